@@ -2,6 +2,7 @@
 the same PTX files, in the same run.
 
     python benchmarks/bench_run.py [--points 20] [--repeats 3] [--workers 2] [--methods nominal]
+        [--no-cloudcompare]
 
 Reports points per second per core of the whole run and per stage (medians), the ratio of our
 whole run to CloudCompare's load time (``QT_QPA_PLATFORM=offscreen CloudCompare -SILENT -O FILE``
@@ -48,6 +49,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--methods", default="nominal")
     ap.add_argument("--pixel-m", type=float, default=None, help="map pixel (default: auto)")
+    ap.add_argument("--no-cloudcompare", action="store_true",
+                    help="skip the CloudCompare load (quick iterations; the ratio is then null)")
     args = ap.parse_args()
     points = int(args.points * 1_000_000)
     out = simulated(points)
@@ -66,7 +69,7 @@ def main() -> None:
             stage_times.append(summary.times_s)
             stats = summary.stats
         rss = worker_peak_rss_mb(runner.client)
-    cc = cloudcompare_load(files)
+    cc = None if args.no_cloudcompare else cloudcompare_load(files)
     grid = stats["grid_points"]
     whole = median(totals)
     row = {

@@ -47,6 +47,9 @@ _ZTAB_STEP_M = 0.05
 BOX_MARGIN_M = 0.01
 #: numeric integration grid (per axis) of the patch area and volume
 _AREA_GRID = 800
+#: the inspectors' repair depth (DESIGN.md section 5): truth.json also gives each patch's area
+#: and volume past it (``area_past_repair_m2``, ``volume_past_repair_m3``), what regions measure
+REPAIR_DEPTH_M = 0.05
 
 _SEGMENT_CODES = {"cylinder": 0, "cone": 1, "torus": 2}
 #: columns of the packed segment array
@@ -145,9 +148,13 @@ class Patch:
     def kind(self) -> str:
         return "wearing" if self.sign > 0 else "scaffolding"
 
-    def to_dict(self, segments: Sequence[Segment]) -> dict[str, Any]:
-        """The truth.json record, with area_m2 and volume_m3 integrated numerically."""
+    def to_dict(self, segments: Sequence[Segment],
+                distortion: Distortion | None = None) -> dict[str, Any]:
+        """The truth.json record, with area_m2 and volume_m3 (whole footprint on the profile
+        surface) and the area and volume past the repair depth on the distorted wall, integrated
+        numerically (:func:`patch_area_volume`)."""
         area, volume = patch_area_volume(self, segments)
+        area_past, volume_past = patch_area_volume(self, segments, REPAIR_DEPTH_M, distortion)
         return {
             "id": int(self.id),
             "kind": self.kind,
@@ -159,6 +166,8 @@ class Patch:
             "depth_m": float(self.depth_m),
             "area_m2": area,
             "volume_m3": volume,
+            "area_past_repair_m2": area_past,
+            "volume_past_repair_m3": volume_past,
         }
 
     @classmethod
@@ -187,7 +196,7 @@ class WallModel:
         return {
             "segments": [s.to_dict() for s in self.segments],
             "distortion": self.distortion.to_dict(),
-            "patches": [p.to_dict(self.segments) for p in self.patches],
+            "patches": [p.to_dict(self.segments, self.distortion) for p in self.patches],
         }
 
 
@@ -340,18 +349,51 @@ def patch_masks(theta_rad: np.ndarray, z_m: np.ndarray,
     return index, core
 
 
-def patch_area_volume(patch: Patch, segments: Sequence[Segment]) -> tuple[float, float]:
-    """Footprint area (m^2) and volume (m^3) of a patch on the profile surface, integrated
-    numerically (midpoint rule) with the surface element sqrt(1 + R'(z)^2) ds dz."""
+def patch_area_volume(patch: Patch, segments: Sequence[Segment], min_depth_m: float = 0.0,
+                      distortion: Distortion | None = None) -> tuple[float, float]:
+    """Area (m^2) and volume (m^3) of a patch on the undeteriorated wall, integrated numerically
+    (midpoint rule over the patch's (s, z) box).
+
+    Without ``distortion`` the wall is the profile surface r = R(z), surface element
+    sqrt(1 + R'(z)^2) ds dz. With it the wall is W = R(z) + distortion(theta, z), surface
+    element (W / R) f ds dz with f = sqrt(1 + W_z^2 + (W_theta / W)^2), and a radial depth D
+    reads D / f along the wall's normal, as the maps measure it.
+
+    With ``min_depth_m = 0`` this is the whole footprint. With a repair depth ``min_depth_m > 0``
+    it is the part of the patch at least that deep along the normal and the material in that
+    part: what a region of pixels past that depth measures on a noiseless map (0, 0 for a patch
+    shallower than the depth).
+    """
+    if not (np.isfinite(min_depth_m) and min_depth_m >= 0.0):
+        raise ValueError(f"min_depth_m {min_depth_m!r} is not a non-negative depth")
     n = _AREA_GRID
     g = -1.0 + (np.arange(n) + 0.5) * (2.0 / n)
     hw, hh = 0.5 * patch.width_m, 0.5 * patch.height_m
-    _, slope = profile_radius(segments, patch.z_m + hh * g)
-    stretch = np.sqrt(1.0 + slope**2)[None, :]          # along v (axis 1)
-    w = _taper_weight(g[:, None], g[None, :])
+    z = patch.z_m + hh * g
+    radius, slope = profile_radius(segments, z)
+    w = _taper_weight(g[:, None], g[None, :])              # (s, z)
     cell = (2.0 * hw / n) * (2.0 * hh / n)
-    area = float(np.sum((w > 0.0) * stretch) * cell)
-    volume = float(np.sum(w * stretch) * cell * patch.depth_m)
+    if distortion is None or not distortion.terms:
+        factor = np.broadcast_to(np.sqrt(1.0 + slope**2)[None, :], w.shape)
+        element = factor
+    else:
+        theta = patch.theta_rad + (hw * g)[:, None] / radius[None, :]
+        zz = np.broadcast_to(z[None, :], theta.shape)
+
+        def wall(t: np.ndarray, h: np.ndarray) -> np.ndarray:
+            return profile_radius(segments, h.ravel())[0].reshape(h.shape) + distortion_radius(
+                t, h, distortion)
+
+        ht, hz = 1e-5, 1e-4
+        wv = wall(theta, zz)
+        w_t = (wall(theta + ht, zz) - wall(theta - ht, zz)) / (2 * ht)
+        w_z = (wall(theta, zz + hz) - wall(theta, zz - hz)) / (2 * hz)
+        factor = np.sqrt(1.0 + w_z**2 + (w_t / wv) ** 2)
+        element = wv / radius[None, :] * factor
+    depth = w * patch.depth_m / factor
+    inside = (w > 0.0) if min_depth_m == 0.0 else (depth >= min_depth_m)
+    area = float(np.sum(inside * element) * cell)
+    volume = float(np.sum(depth * inside * element) * cell)
     return area, volume
 
 

@@ -14,6 +14,8 @@ from tasks.simulate import (
     CORE_FRACTION,
     HIT_NAMES,
     PRESETS,
+    Distortion,
+    DistortionTerm,
     Patch,
     WallModel,
     distortion_radius,
@@ -158,13 +160,63 @@ def test_patch_area_and_volume_match_the_profile():
     d = true_deterioration(p["theta_rad"] + s / radius, z, t)
     assert np.mean(d != 0) * 0.36 == pytest.approx(p["area_m2"], rel=0.01)
     assert np.mean(np.abs(d)) * 0.36 == pytest.approx(p["volume_m3"], rel=0.01)
-    # a cone stretches the surface by sqrt(1 + R'^2)
+    # a cone stretches the surface by f = sqrt(1 + R'^2); a radial depth D is D / f thick
+    # along the normal, so the volume (the shell between R and R + D) is not stretched
     segs = segments_from_dicts([{"type": "cone", "z_min": 0.0, "z_max": 2.0,
                                  "radius_bottom": 5.0, "radius_top": 6.0}])
     area, volume = patch_area_volume(Patch(0, 1, 1.0, 1.0, 0.8, 0.6, 0.05), segs)
     stretch = np.sqrt(1 + 0.5**2)
     assert area == pytest.approx(AREA_FRACTION * 0.48 * stretch, rel=2e-3)
-    assert volume == pytest.approx(VOLUME_FRACTION * 0.48 * 0.05 * stretch, rel=2e-3)
+    assert volume == pytest.approx(VOLUME_FRACTION * 0.48 * 0.05, rel=2e-3)
+    # past a depth along the normal: the cone's patch reads 0.05 / f = 0.0447 m deep
+    assert patch_area_volume(Patch(0, 1, 1.0, 1.0, 0.8, 0.6, 0.05), segs, 0.045) == (0.0, 0.0)
+    assert patch_area_volume(Patch(0, 1, 1.0, 1.0, 0.8, 0.6, 0.05), segs, 0.044)[0] > 0.0
+
+
+def test_patch_area_volume_past_the_repair_depth():
+    """The part of a patch at least ``min_depth`` deep, against Monte Carlo on the numpy
+    deterioration of a lone patch, and the truth.json fields at the repair depth."""
+    segs = segments_from_dicts([{"type": "cylinder", "z_min": 0.0, "z_max": 4.0, "radius": 5.0}])
+    patch = Patch(0, -1, 1.0, 2.0, 0.9, 0.7, 0.08)
+    model = WallModel(tuple(segs), Distortion(), (patch,))
+    rng = np.random.default_rng(5)
+    s = rng.uniform(-0.45, 0.45, 600_000)
+    z = 2.0 + rng.uniform(-0.35, 0.35, 600_000)
+    d = np.abs(true_deterioration(1.0 + s / 5.0, z, model))
+    box = 0.9 * 0.7
+    for t in (0.0, 0.03, 0.05, 0.079):
+        area, volume = patch_area_volume(patch, segs, t)
+        past = d > 0 if t == 0.0 else d >= t
+        assert area == pytest.approx(np.mean(past) * box, rel=0.01)
+        assert volume == pytest.approx(np.mean(d * past) * box, rel=0.01)
+    # past depths shrink the area towards the core, and nothing is past the full depth
+    a0, _ = patch_area_volume(patch, segs, 0.0)
+    a5, _ = patch_area_volume(patch, segs, 0.05)
+    assert 0.36 * box < a5 < a0
+    assert patch_area_volume(patch, segs, 0.081) == (0.0, 0.0)
+    rec = patch.to_dict(segs)
+    assert rec["area_past_repair_m2"] == pytest.approx(a5)
+    assert rec["volume_past_repair_m3"] == pytest.approx(patch_area_volume(patch, segs, 0.05)[1])
+    with pytest.raises(ValueError, match="min_depth_m"):
+        patch_area_volume(patch, segs, -0.01)
+    # on a distorted wall: area on W = R + distortion, depth along its normal (Monte Carlo with
+    # the surface element and normal factor from finite differences of the numpy wall)
+    dist = Distortion((DistortionTerm(0.3, 3, 0.4, 2.0, 0.2),))
+    bent = WallModel(tuple(segs), dist, ())
+    th = 1.0 + s / 5.0
+
+    def w_of(t, h):
+        return wall_radius(t, h, bent)
+
+    wv = w_of(th, z)
+    w_t = (w_of(th + 1e-5, z) - w_of(th - 1e-5, z)) / 2e-5
+    w_z = (w_of(th, z + 1e-4) - w_of(th, z - 1e-4)) / 2e-4
+    f = np.sqrt(1 + w_z**2 + (w_t / wv) ** 2)
+    element = wv / 5.0 * f
+    dn = d / f
+    area, volume = patch_area_volume(patch, segs, 0.05, dist)
+    assert area == pytest.approx(np.mean((dn >= 0.05) * element) * box, rel=0.01)
+    assert volume == pytest.approx(np.mean(dn * (dn >= 0.05) * element) * box, rel=0.01)
 
 
 def test_paper_determinism_and_seed():

@@ -40,8 +40,14 @@ def run_preset(preset: str, seed: int, points: int | None, scale: float) -> dict
     seconds = time.perf_counter() - t0
     scores = evaluate_store(cfg.store, str(files.truth))
     return {"preset": preset, "seconds": round(seconds, 1), "store": cfg.store,
-            "methods": {m: {k: v for k, v in s.items() if k != "per_patch"}
-                        for m, s in scores["methods"].items()}}
+            "methods": {m: _summary(s) for m, s in scores["methods"].items()}}
+
+
+def _summary(score: dict) -> dict:
+    out = {k: v for k, v in score.items() if k != "per_patch"}
+    if "regions" in out:
+        out["regions"] = {k: v for k, v in out["regions"].items() if k != "per_patch"}
+    return out
 
 
 def markdown(rows: list[dict]) -> str:
@@ -56,6 +62,21 @@ def markdown(rows: list[dict]) -> str:
                          f"{100 * s['false_alarm']:.2f} %, depth error "
                          f"{1000 * s['depth_error_m']:.1f} mm")
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    for r in rows:
+        regs = {m: s.get("regions") for m, s in r["methods"].items()}
+        if not any(v and v["patches_past_depth"] for v in regs.values()):
+            continue
+        lines += ["", f"Regions on `{r['preset']}` (patches deeper than the repair depth "
+                      f"{next(v for v in regs.values() if v)['min_depth_m']} m against truth.json; "
+                      "errors are medians of |measured / true - 1|):", "",
+                  "| method | patches with a region | regions over no patch | area error | "
+                  "volume error |", "|---|---|---|---|---|"]
+        for m in METHODS:
+            v = regs.get(m)
+            if v:
+                lines.append(f"| {m} | {v['matched']} / {v['patches_past_depth']} | "
+                             f"{v['unmatched_regions']} | {100 * v['area_error_median']:.1f} % | "
+                             f"{100 * v['volume_error_median']:.1f} % |")
     return "\n".join(lines)
 
 

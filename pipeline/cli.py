@@ -266,13 +266,25 @@ def evaluate(
         sys.stdout.write(json.dumps(scores, indent=1) + "\n")
         return
     table = Table(title=f"{store} against {truth}", header_style="bold")
-    for col in ("method", "recall", "patches found", "false alarm", "depth error", "verdict"):
+    for col in ("method", "recall", "patches found", "false alarm", "depth error", "verdict",
+                "regions matched", "area error", "volume error"):
         table.add_column(col)
     for method, s in scores["methods"].items():
+        reg = s.get("regions")
+        region_cells = ["-", "-", "-"] if reg is None else [
+            f"{reg['matched']}/{reg['patches_past_depth']} +{reg['unmatched_regions']}",
+            "-" if reg["area_error_median"] is None else f"{100 * reg['area_error_median']:.1f} %",
+            "-" if reg["volume_error_median"] is None else f"{100 * reg['volume_error_median']:.1f} %",
+        ]
         table.add_row(method, f"{s['recall']:.2f}", f"{s['found']} / {s['patches']}",
                       f"{100 * s['false_alarm']:.2f} %", f"{1000 * s['depth_error_m']:.1f} mm",
-                      s["verdict"])
+                      s["verdict"], *region_cells)
     console.print(table)
+    if any(s.get("regions") for s in scores["methods"].values()):
+        console.print("regions: patches deeper than the repair depth with a region of their kind "
+                      "over their centre; area and volume errors are medians of |measured / true "
+                      "- 1| against the truth's part of each patch past that depth; +N: regions "
+                      "over no patch")
 
 
 class TableFormat(StrEnum):

@@ -10,7 +10,14 @@ and how deep. Per method:
 - *false alarm*: the fraction of observed healthy pixels (outside every patch footprint) with
   |difference| > 1 cm;
 - *depth error*: the median over all observed core pixels of |difference - true depth|;
-- verdict ``Detected`` when every patch is found and false alarms stay under 1 %.
+- verdict ``Detected`` when every patch is found and false alarms stay under 1 %;
+- *regions* (when the store has ``regions/<method>``): each patch deeper than the regions'
+  repair depth is matched to the region of its kind that holds its centre (the centre put on
+  the true wall and taken to the fitted frame), and the region's area and volume are compared
+  with the truth's part of the patch past that depth along the normal of the distorted wall
+  (``tasks.simulate.wall.patch_area_volume``):
+  relative errors per patch and their medians, patches without a region and regions without a
+  patch.
 
 The map is read in bands of rows, never whole.
 """
@@ -28,7 +35,14 @@ from storage.errors import FurnaceError, JobError
 from storage.store import FurnaceStore
 from tasks.frame import AxisFrame
 from tasks.profile import profile_radius, segments_from_dicts
-from tasks.simulate.wall import as_model, distortion_radius, patch_masks, true_deterioration
+from tasks.simulate.wall import (
+    as_model,
+    distortion_radius,
+    patch_area_volume,
+    patch_masks,
+    true_deterioration,
+    wall_radius,
+)
 from tasks.surfaces import surface_class
 
 HEALTHY_LIMIT_M = 0.01
@@ -127,9 +141,60 @@ def evaluate_method(store: FurnaceStore, method: str, truth: Mapping[str, Any]) 
     found = sum(p["found"] for p in per_patch)
     recall = found / n_p if n_p else 1.0
     verdict = "Detected" if found == n_p and false_alarm < FALSE_ALARM_LIMIT else "Failed"
-    return {"recall": round(recall, 4), "found": found, "patches": n_p,
-            "false_alarm": round(false_alarm, 5), "depth_error_m": round(depth_error, 5),
-            "verdict": verdict, "observed_pixels": observed, "per_patch": per_patch}
+    out = {"recall": round(recall, 4), "found": found, "patches": n_p,
+           "false_alarm": round(false_alarm, 5), "depth_error_m": round(depth_error, 5),
+           "verdict": verdict, "observed_pixels": observed, "per_patch": per_patch}
+    if f"regions/{method}" in store.root:
+        out["regions"] = compare_regions(dict(store.root[f"regions/{method}"].attrs), truth, fitted)
+    return out
+
+
+def _in_box(theta: float, z: float, bbox: Sequence[float]) -> bool:
+    t0, z0, t1, z1 = bbox
+    if not z0 <= z <= z1:
+        return False
+    return t0 <= theta <= t1 if t0 <= t1 else (theta >= t0 or theta <= t1)
+
+
+def compare_regions(table: Mapping[str, Any], truth: Mapping[str, Any],
+                    fitted: AxisFrame) -> dict[str, Any]:
+    """Regions against the truth's patches past the same repair depth (module docstring)."""
+    model = as_model(truth)
+    true_frame = AxisFrame.from_dict(truth["axis"])
+    min_depth = float(table["min_depth_m"])
+    regions = list(table["regions"])
+    used: set[int] = set()
+    rows = []
+    for p in model.patches:
+        area, volume = patch_area_volume(p, model.segments, min_depth, model.distortion)
+        if area <= 0.0:
+            continue
+        r = wall_radius(np.array([p.theta_rad]), np.array([p.z_m]), model)
+        world = true_frame.to_world(np.array([p.theta_rad]), np.array([p.z_m]), r)
+        th, zz, _ = fitted.to_cylindrical(world)
+        hits = [i for i, reg in enumerate(regions)
+                if reg["kind"] == p.kind and _in_box(float(th[0]), float(zz[0]), reg["bbox"])]
+        row: dict[str, Any] = {"id": p.id, "kind": p.kind, "depth_m": p.depth_m,
+                               "true_area_m2": round(area, 4), "true_volume_m3": round(volume, 5),
+                               "region": None}
+        if hits:
+            best = max(hits, key=lambda i: regions[i]["area_m2"])
+            used.update(hits)
+            reg = regions[best]
+            row.update(region=reg["id"], area_m2=round(reg["area_m2"], 4),
+                       volume_m3=round(reg["volume_m3"], 5),
+                       area_error=round(reg["area_m2"] / area - 1.0, 4),
+                       volume_error=round(reg["volume_m3"] / volume - 1.0, 4))
+        rows.append(row)
+    matched = [r for r in rows if r["region"] is not None]
+
+    def med(key: str) -> float | None:
+        return round(float(np.median([abs(r[key]) for r in matched])), 4) if matched else None
+
+    return {"min_depth_m": min_depth, "patches_past_depth": len(rows), "matched": len(matched),
+            "unmatched_regions": len(regions) - len(used),
+            "area_error_median": med("area_error"), "volume_error_median": med("volume_error"),
+            "per_patch": rows}
 
 
 def evaluate_store(url: str, truth_path: str,

@@ -22,7 +22,8 @@ def furnace_job(tmp_path_factory):
     out = tmp_path_factory.mktemp("furnace")
     files = write_simulation(out, preset="furnace", seed=3, scale=0.5, points=1_200_000)
     cfg = load_job(str(files.job), env={})
-    cfg = cfg.replace(ingest=cfg.ingest.__class__(chunk_points=150_000))
+    cfg = cfg.replace(ingest=cfg.ingest.__class__(chunk_points=150_000),
+                      methods=("nominal", "robust"))
     with Runner("threads") as runner:
         summary = run_job(cfg, runner)
     return files, cfg, summary
@@ -130,3 +131,33 @@ def test_rerun_resumes_and_changed_parameters_are_refused(furnace_job):
     changed = cfg.replace(sections=cfg.sections.__class__(interval_m=0.1))
     with Runner("sync") as runner, pytest.raises(StoreError, match="another job"):
         run_job(changed, runner)
+
+
+def test_evaluate_scores_patches_and_regions_against_the_truth(furnace_job):
+    """``furnace evaluate --json``: the robust reference finds every patch and its regions
+    measure the truth's area and volume past the repair depth; nominal sees the distortion."""
+    import subprocess
+    import sys
+
+    files, cfg, _ = furnace_job
+    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", cfg.store, "--truth",
+                          str(files.truth), "--json"], capture_output=True, text=True, check=True)
+    scores = json.loads(out.stdout)["methods"]
+    truth = json.loads(files.truth.read_text())
+    assert set(scores) == {"nominal", "robust"}
+    robust, nominal = scores["robust"], scores["nominal"]
+    assert robust["verdict"] == "Detected"
+    assert robust["found"] == robust["patches"] == len(truth["patches"])
+    assert robust["depth_error_m"] < 0.003
+    # the as-built distortion reads as deterioration on the nominal surfaces (paper Fig. 7)
+    assert nominal["false_alarm"] > 10 * robust["false_alarm"]
+    reg = robust["regions"]
+    past = [p for p in truth["patches"] if p["depth_m"] >= reg["min_depth_m"]]
+    assert reg["min_depth_m"] == 0.05 and reg["patches_past_depth"] == len(past) > 0
+    assert reg["matched"] == len(past)
+    for row in reg["per_patch"]:
+        rec = next(p for p in truth["patches"] if p["id"] == row["id"])
+        assert row["true_area_m2"] == pytest.approx(rec["area_past_repair_m2"], abs=1e-4)
+        assert row["kind"] == rec["kind"]
+    assert reg["area_error_median"] < 0.05
+    assert reg["volume_error_median"] < 0.05

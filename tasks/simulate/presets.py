@@ -5,8 +5,12 @@
   ``A sin(2 pi z / 6.6) sin(2 theta)`` with A = 0 / 0.10 / 0.50 m. The paper's circumferential
   wavelength of 6.6 m would give 10 / 6.6 = 1.52 waves, which does not close at theta = 0, so
   it is rounded to n = 2 whole waves (a 5 m wavelength along the circumference); truth.json says
-  so. 9 wearing patches (z = 7 m) and 9 scaffolding patches (z = 3 m), 0.6 m x 0.6 m, 1 to 9 cm
-  deep growing with theta, centred at arc lengths 1, 2, ..., 9 m (clear of theta = 0). One scan
+  so. 9 wearing patches (z = 7 m) and 9 scaffolding patches (z = 3 m), 0.3 m x 0.3 m, 1 to 9 cm
+  deep growing with theta, centred at arc lengths 1, 2, ..., 9 m (clear of theta = 0). The
+  paper gives no patch size ("arbitrary width"); the size decides whether its 8 x 8 B-spline
+  (1.25 m spans) can tell a patch from the distortion, as the paper reports it can: measured on
+  ``paper-none``, the B-spline absorbs enough of 0.6 m patches to leave 6 % of the healthy wall
+  past 1 cm around them, 0.8 % at 0.4 m and 0.2 % at 0.3 m (``benchmarks/table3.py``). One scan
   of 500 x 500 points sampled on the regular (theta, z) grid of cell centres (columns = theta,
   rows = z) in world coordinates (identity matrix), Gaussian noise sigma 3 mm on each coordinate
   (as the paper: "normal distribution errors were added to coordinates").
@@ -67,6 +71,8 @@ PAPER_CIRCUMFERENCE_M = 10.0
 PAPER_WAVELENGTH_M = 6.6
 PAPER_SIDE = 500
 PAPER_SIGMA_M = 0.003
+#: side of the paper presets' square patches (the paper: "arbitrary width"), see the module doc
+PAPER_PATCH_M = 0.3
 
 FURNACE_SCANS = 12
 FURNACE_POINTS = 4_000_000
@@ -202,8 +208,8 @@ def paper_model(preset: str) -> WallModel:
     for band, (sign, z_c) in enumerate(((1, 7.0), (-1, 3.0))):
         for k in range(9):
             s_c = 1.0 + k                         # arc length of the centre, metres
-            patches.append(Patch(band * 9 + k, sign, s_c / radius, z_c, 0.6, 0.6,
-                                 0.01 * (k + 1)))
+            patches.append(Patch(band * 9 + k, sign, s_c / radius, z_c, PAPER_PATCH_M,
+                                 PAPER_PATCH_M, 0.01 * (k + 1)))
     return WallModel((seg,), Distortion(terms, 0.0, desc), tuple(patches))
 
 

@@ -89,12 +89,12 @@ def test_paper_preset_grid_patches_and_distortion(preset):
         ps = sorted((p for p in t["patches"] if p["kind"] == kind), key=lambda p: p["theta_rad"])
         assert len(ps) == 9
         assert [round(p["depth_m"] * 100) for p in ps] == list(range(1, 10))
-        assert all(p["sign"] == sign and p["width_m"] == p["height_m"] == 0.6 for p in ps)
+        assert all(p["sign"] == sign and p["width_m"] == p["height_m"] == 0.3 for p in ps)
         assert len({p["z_m"] for p in ps}) == 1                     # one band of height
         s = np.array([p["theta_rad"] for p in ps]) * seg["radius"]
-        assert s[0] - 0.3 > 0.5
-        assert 10.0 - (s[-1] + 0.3) > 0.5
-        assert np.all(np.diff(s) > 0.6)                              # no overlap
+        assert s[0] - 0.15 > 0.5
+        assert 10.0 - (s[-1] + 0.15) > 0.5
+        assert np.all(np.diff(s) > 0.3)                              # no overlap
     assert {p["z_m"] for p in t["patches"] if p["sign"] > 0} != \
         {p["z_m"] for p in t["patches"] if p["sign"] < 0}
 
@@ -128,8 +128,10 @@ def test_paper_deterioration_at_centres_edges_and_far():
     assert np.array_equal(index, [p["id"] for p in t["patches"]])
     assert core.all()
     radius = t["segments"][0]["radius"]
+    half = 0.5 * t["patches"][0]["width_m"]
+    assert all(p["width_m"] == p["height_m"] == 2 * half for p in t["patches"])
     # 0.8 of the half-width: in the footprint and the taper, out of the core
-    edge = th + 0.8 * 0.3 / radius
+    edge = th + 0.8 * half / radius
     d_edge = true_deterioration(edge, z, t)
     assert np.all(np.abs(d_edge) < np.abs(signed))
     assert np.all(d_edge * signed > 0)
@@ -137,7 +139,7 @@ def test_paper_deterioration_at_centres_edges_and_far():
     assert np.array_equal(index, [p["id"] for p in t["patches"]])
     assert not core.any()
     # at the core edge (0.6 of the half-size) still full depth
-    assert np.allclose(true_deterioration(th + 0.6 * 0.3 / radius * (1 - 1e-9), z, t), signed)
+    assert np.allclose(true_deterioration(th + 0.6 * half / radius * (1 - 1e-9), z, t), signed)
     # far from every patch: the bands at z = 0.5, 5 and 9.5 m, and theta = 0
     far_t, far_z = np.meshgrid(np.linspace(0, 2 * np.pi, 97), [0.5, 5.0, 9.5])
     assert np.all(true_deterioration(far_t, far_z, t) == 0)
@@ -155,11 +157,13 @@ def test_patch_area_and_volume_match_the_profile():
     p = t["patches"][4]
     radius = t["segments"][0]["radius"]
     rng = np.random.default_rng(0)
-    s = rng.uniform(-0.3, 0.3, 400_000)
-    z = p["z_m"] + rng.uniform(-0.3, 0.3, 400_000)
+    half = 0.5 * p["width_m"]
+    s = rng.uniform(-half, half, 400_000)
+    z = p["z_m"] + rng.uniform(-half, half, 400_000)
     d = true_deterioration(p["theta_rad"] + s / radius, z, t)
-    assert np.mean(d != 0) * 0.36 == pytest.approx(p["area_m2"], rel=0.01)
-    assert np.mean(np.abs(d)) * 0.36 == pytest.approx(p["volume_m3"], rel=0.01)
+    box = (2 * half) ** 2
+    assert np.mean(d != 0) * box == pytest.approx(p["area_m2"], rel=0.01)
+    assert np.mean(np.abs(d)) * box == pytest.approx(p["volume_m3"], rel=0.01)
     # a cone stretches the surface by f = sqrt(1 + R'^2); a radial depth D is D / f thick
     # along the normal, so the volume (the shell between R and R + D) is not stretched
     segs = segments_from_dicts([{"type": "cone", "z_min": 0.0, "z_max": 2.0,

@@ -58,9 +58,12 @@ def markdown(rows: list[dict]) -> str:
         cells = []
         for r in rows:
             s = r["methods"][m]
-            cells.append(f"**{s['verdict']}**: recall {s['recall']:.2f}, false alarm "
-                         f"{100 * s['false_alarm']:.2f} %, depth error "
-                         f"{1000 * s['depth_error_m']:.1f} mm")
+            cell = (f"**{s['verdict']}**: recall {s['recall']:.2f}, false alarm "
+                    f"{100 * s['false_alarm']:.2f} %, depth error "
+                    f"{1000 * s['depth_error_m']:.1f} mm")
+            if r["preset"] == "furnace" and s.get("false_red_top") is not None:
+                cell += f", false red at the top {100 * s['false_red_top']:.2f} %"
+            cells.append(cell)
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     for r in rows:
         regs = {m: s.get("regions") for m, s in r["methods"].items()}

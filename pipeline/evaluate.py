@@ -9,6 +9,9 @@ and how deep. Per method:
   radial depth / sqrt(1 + (W_theta / W)^2 + W_z^2), as the maps measure it);
 - *false alarm*: the fraction of observed healthy pixels (outside every patch footprint) with
   |difference| > 1 cm;
+- *false red at the top* (the paper's Fig. 9 failure, where the points thin out): the fraction of
+  observed healthy pixels in the top quarter of the fitted profile's height that read wearing
+  past 1 cm (``false_red_top``), beside the same fraction below it (``false_red_below``);
 - *depth error*: the median over all observed core pixels of |difference - true depth|;
 - verdict ``Detected`` when every patch is found and false alarms stay under 1 %;
 - *regions* (when the store has ``regions/<method>``): each patch deeper than the regions'
@@ -92,6 +95,11 @@ def evaluate_method(store: FurnaceStore, method: str, truth: Mapping[str, Any]) 
     errors: list[list[np.ndarray]] = [[] for _ in range(n_p)]
     measured: list[list[np.ndarray]] = [[] for _ in range(n_p)]
     healthy_obs = healthy_bad = observed = 0
+    fitted_segments = store.attrs.get("segments") or truth["segments"]
+    z_lo = min(float(g["z_min"]) for g in fitted_segments)
+    z_hi = max(float(g["z_max"]) for g in fitted_segments)
+    z_top = z_lo + 0.75 * (z_hi - z_lo)
+    red = np.zeros((2, 2), np.int64)        # [below, top] x [healthy observed, red past 1 cm]
     theta_c = level.theta_centers()
     z_all = level.z_centers()
     for r0 in range(0, level.n_z, ROWS_PER_BLOCK):
@@ -113,6 +121,11 @@ def evaluate_method(store: FurnaceStore, method: str, truth: Mapping[str, Any]) 
         healthy = index < 0
         healthy_obs += int(healthy.sum())
         healthy_bad += int((np.abs(dv[healthy]) > HEALTHY_LIMIT_M).sum())
+        top = zz[healthy] >= z_top
+        is_red = dv[healthy] > HEALTHY_LIMIT_M
+        for part, sel in enumerate((~top, top)):
+            red[part, 0] += int(sel.sum())
+            red[part, 1] += int((is_red & sel).sum())
         in_core = np.flatnonzero(core & (index >= 0))
         for k in np.unique(index[in_core]):
             sel = in_core[index[in_core] == k]
@@ -141,8 +154,11 @@ def evaluate_method(store: FurnaceStore, method: str, truth: Mapping[str, Any]) 
     found = sum(p["found"] for p in per_patch)
     recall = found / n_p if n_p else 1.0
     verdict = "Detected" if found == n_p and false_alarm < FALSE_ALARM_LIMIT else "Failed"
+    below, top_share = (round(float(red[i, 1] / red[i, 0]), 5) if red[i, 0] else None
+                        for i in (0, 1))
     out = {"recall": round(recall, 4), "found": found, "patches": n_p,
            "false_alarm": round(false_alarm, 5), "depth_error_m": round(depth_error, 5),
+           "false_red_top": top_share, "false_red_below": below,
            "verdict": verdict, "observed_pixels": observed, "per_patch": per_patch}
     if f"regions/{method}" in store.root:
         out["regions"] = compare_regions(dict(store.root[f"regions/{method}"].attrs), truth, fitted)

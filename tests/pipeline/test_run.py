@@ -149,6 +149,9 @@ def test_evaluate_scores_patches_and_regions_against_the_truth(furnace_job):
     assert robust["verdict"] == "Detected"
     assert robust["found"] == robust["patches"] == len(truth["patches"])
     assert robust["depth_error_m"] < 0.003
+    # no false red where the points thin out at the top (the paper's Fig. 9 failure)
+    assert robust["false_red_top"] < 0.005
+    assert 0.0 <= nominal["false_red_below"] <= 1.0
     # the as-built distortion reads as deterioration on the nominal surfaces (paper Fig. 7)
     assert nominal["false_alarm"] > 10 * robust["false_alarm"]
     reg = robust["regions"]

@@ -58,7 +58,8 @@ def markdown(rows: list[dict]) -> str:
         cells = []
         for r in rows:
             s = r["methods"][m]
-            cell = (f"**{s['verdict']}**: recall {s['recall']:.2f}, false alarm "
+            paper = "" if r["preset"] == "furnace" else f" (paper's criterion: {s['paper_verdict']})"
+            cell = (f"**{s['verdict']}**{paper}: recall {s['recall']:.2f}, false alarm "
                     f"{100 * s['false_alarm']:.2f} %, depth error "
                     f"{1000 * s['depth_error_m']:.1f} mm")
             if r["preset"] == "furnace" and s.get("false_red_top") is not None:

@@ -267,7 +267,7 @@ def evaluate(
         return
     table = Table(title=f"{store} against {truth}", header_style="bold")
     for col in ("method", "recall", "patches found", "false alarm", "depth error", "verdict",
-                "regions matched", "area error", "volume error"):
+                "paper's verdict", "regions matched", "area error", "volume error"):
         table.add_column(col)
     for method, s in scores["methods"].items():
         reg = s.get("regions")
@@ -278,8 +278,10 @@ def evaluate(
         ]
         table.add_row(method, f"{s['recall']:.2f}", f"{s['found']} / {s['patches']}",
                       f"{100 * s['false_alarm']:.2f} %", f"{1000 * s['depth_error_m']:.1f} mm",
-                      s["verdict"], *region_cells)
+                      s["verdict"], s["paper_verdict"], *region_cells)
     console.print(table)
+    console.print("verdict: every patch found and false alarms under 1 %; paper's verdict: every "
+                  "patch found (the paper's Table 3 criterion)")
     if any(s.get("regions") for s in scores["methods"].values()):
         console.print("regions: patches deeper than the repair depth with a region of their kind "
                       "over their centre; area and volume errors are medians of |measured / true "

@@ -13,7 +13,10 @@ and how deep. Per method:
   observed healthy pixels in the top quarter of the fitted profile's height that read wearing
   past 1 cm (``false_red_top``), beside the same fraction below it (``false_red_below``);
 - *depth error*: the median over all observed core pixels of |difference - true depth|;
-- verdict ``Detected`` when every patch is found and false alarms stay under 1 %;
+- verdict ``Detected`` when every patch is found and false alarms stay under 1 % (DESIGN.md
+  section 7); ``paper_verdict`` is the paper's own criterion (Table 3: "detected when all
+  scaffolding and wearing regions could be detected"), every patch found whatever the false
+  alarms;
 - *regions* (when the store has ``regions/<method>``): each patch deeper than the regions'
   repair depth is matched to the region of its kind that holds its centre (the centre put on
   the true wall and taken to the fitted frame), and the region's area and volume are compared
@@ -159,7 +162,8 @@ def evaluate_method(store: FurnaceStore, method: str, truth: Mapping[str, Any]) 
     out = {"recall": round(recall, 4), "found": found, "patches": n_p,
            "false_alarm": round(false_alarm, 5), "depth_error_m": round(depth_error, 5),
            "false_red_top": top_share, "false_red_below": below,
-           "verdict": verdict, "observed_pixels": observed, "per_patch": per_patch}
+           "verdict": verdict, "paper_verdict": "Detected" if found == n_p else "Failed",
+           "observed_pixels": observed, "per_patch": per_patch}
     if f"regions/{method}" in store.root:
         out["regions"] = compare_regions(dict(store.root[f"regions/{method}"].attrs), truth, fitted)
     return out

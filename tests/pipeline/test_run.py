@@ -146,7 +146,7 @@ def test_evaluate_scores_patches_and_regions_against_the_truth(furnace_job):
     truth = json.loads(files.truth.read_text())
     assert set(scores) == {"nominal", "robust"}
     robust, nominal = scores["robust"], scores["nominal"]
-    assert robust["verdict"] == "Detected"
+    assert robust["verdict"] == robust["paper_verdict"] == "Detected"
     assert robust["found"] == robust["patches"] == len(truth["patches"])
     assert robust["depth_error_m"] < 0.003
     # no false red where the points thin out at the top (the paper's Fig. 9 failure)

@@ -22,7 +22,7 @@ and how deep. Per method:
   the true wall and taken to the fitted frame), and the region's area and volume are compared
   with the truth's part of the patch past that depth along the normal of the distorted wall
   (``tasks.simulate.wall.patch_area_volume``):
-  relative errors per patch and their medians, patches without a region and regions without a
+  relative errors per patch and their medians, patches without a region and regions over no
   patch.
 
 The map is read in bands of rows, never whole.
@@ -186,14 +186,17 @@ def compare_regions(table: Mapping[str, Any], truth: Mapping[str, Any],
     used: set[int] = set()
     rows = []
     for p in model.patches:
-        area, volume = patch_area_volume(p, model.segments, min_depth, model.distortion)
-        if area <= 0.0:
-            continue
         r = wall_radius(np.array([p.theta_rad]), np.array([p.z_m]), model)
         world = true_frame.to_world(np.array([p.theta_rad]), np.array([p.z_m]), r)
         th, zz, _ = fitted.to_cylindrical(world)
         hits = [i for i, reg in enumerate(regions)
                 if reg["kind"] == p.kind and _in_box(float(th[0]), float(zz[0]), reg["bbox"])]
+        area, volume = patch_area_volume(p, model.segments, min_depth, model.distortion)
+        if area <= 0.0:
+            # a patch at or under the depth: a region over it (noise past the depth) is no
+            # false region, but there is no truth to compare its size with
+            used.update(hits)
+            continue
         row: dict[str, Any] = {"id": p.id, "kind": p.kind, "depth_m": p.depth_m,
                                "true_area_m2": round(area, 4), "true_volume_m3": round(volume, 5),
                                "region": None}

@@ -3,11 +3,21 @@
 Tasks work on groups of consecutive planes read from ``sections/``; only small results (one
 circle per plane, a deterministic subsample of the section points in the map frame) come back
 to the driver, which fits the axis, segments the radius profile and fits each method's surface.
+
+Every method is fitted in memory to that one sample: at most ``SAMPLE_POINTS`` section points,
+every k-th by global index (all of them on small jobs), so the sections are read once for the
+whole stage. The spline fits used to run as passes of partial sums over all section points
+(robust's 9 IRLS passes and bspline's 2 each read all 9.8 M section points of the 20 M point
+furnace: 15.5 of the stage's 18 s); there the sample (1.09 M points) moves the robust reference
+by 0.05 mm RMS (its RMS error against the simulator's true wall goes from 0.190 to 0.193 mm) and
+the bspline one by 0.11 mm RMS (against its own 18 mm model error): far under the 2.5 mm noise.
+The fits are independent and run two at a time on the client (their kernels release the GIL).
 """
 
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,6 +38,11 @@ from tasks.surfaces import surface_class
 GROUP_POINTS = 500_000
 #: section points the surface fits see at most (a deterministic stride over all of them)
 SAMPLE_POINTS = 1_200_000
+#: threads that fit the methods on the client, and the order they are started in (slowest
+#: first; on the 20 M point furnace's sample: robust 0.75 s, strips 0.35, nominal 0.15,
+#: bspline 0.12)
+FIT_THREADS = 2
+FIT_ORDER = ("robust", "strips", "nominal", "bspline")
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,7 +74,7 @@ def plane_groups(offsets: np.ndarray, target_points: int = GROUP_POINTS,
 def circles_task(group: PlaneGroup, store_url: str, params: dict[str, Any], seed: int,
                  stride: int) -> tuple[Any, np.ndarray]:
     """Fit the group's plane circles; also return every ``stride``-th section point (by global
-    index, world coordinates), the sample the non-reducible surface fits see, so the sections
+    index, world coordinates), the sample every surface fit sees, so the sections
     are read once for both."""
     store = FurnaceStore.open(store_url)
     lay = store.section_layout()
@@ -70,15 +85,6 @@ def circles_task(group: PlaneGroup, store_url: str, params: dict[str, Any], seed
                        plane_ids=np.arange(group.p0, group.p1, dtype=np.int64), **params)
     first = (-group.start) % stride
     return fits, np.ascontiguousarray(xyz[first::stride])
-
-
-def partial_task(group: PlaneGroup, store_url: str, axis: dict[str, Any], fit: Any,
-                 state: Any) -> Any:
-    """One chunk of section points' share of a pass of a reducible fit."""
-    store = FurnaceStore.open(store_url)
-    xyz, _plane, _scan = store.read_sections(group.start, group.stop)
-    theta, z, r = AxisFrame.from_dict(axis).to_cylindrical(xyz)
-    return fit.partial(state, theta, z, r)
 
 
 def method_params(method: str, p: Any) -> dict[str, Any]:
@@ -94,24 +100,9 @@ def method_params(method: str, p: Any) -> dict[str, Any]:
 
 
 def fit_reference(method: str, sample: tuple[np.ndarray, np.ndarray, np.ndarray],
-                  segments: list[Segment], store: FurnaceStore, groups: list[PlaneGroup],
-                  axis: dict[str, Any], runner: Runner, params: Any,
-                  max_passes: int = 50) -> dict[str, Any]:
-    """Fit one method: by passes over all section points when it is reducible, else on the
-    deterministic sample."""
-    cls = surface_class(method)
-    reducible = getattr(cls, "reducible", None)
-    if reducible is None:
-        return cls.fit(*sample, segments, **method_params(method, params)).to_params()
-    fit = reducible(segments, **method_params(method, params))
-    state = fit.start()
-    for n in range(max_passes):
-        total = runner.map_reduce(f"{method} {n + 1}", partial_task, groups, fit.combine,
-                                  store.url, axis, fit, state)
-        state, done = fit.update(state, total)
-        if done:
-            break
-    return fit.finish(state).to_params()
+                  segments: list[Segment], params: Any) -> dict[str, Any]:
+    """Fit one method to the deterministic sample of section points (map frame)."""
+    return surface_class(method).fit(*sample, segments, **method_params(method, params)).to_params()
 
 
 def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, Any]:
@@ -152,9 +143,14 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, An
     )
     theta, z, r = frame.to_cylindrical(np.concatenate([xyz for _, xyz in results]))
     segs = segments_from_dicts([s.to_dict() for s in segments])
+    sample = (theta, z, r)
+    # the methods' fits are independent: two at a time on the client while the workers wait
+    # (their numba kernels release the GIL), slowest first; each is deterministic alone
+    order = sorted(cfg.methods, key=lambda m: FIT_ORDER.index(m) if m in FIT_ORDER else -1)
+    with ThreadPoolExecutor(max_workers=min(FIT_THREADS, len(order))) as pool:
+        futures = {m: pool.submit(fit_reference, m, sample, segs, cfg.surfaces) for m in order}
+        fitted = {m: f.result() for m, f in futures.items()}
     for method in cfg.methods:
-        fitted = fit_reference(method, (theta, z, r), segs, store, groups, frame.to_dict(),
-                               runner, cfg.surfaces)
-        store.write_reference(method, fitted)
+        store.write_reference(method, fitted[method])
     return {"planes_fitted": int(ok.sum()), "planes_dropped": int(dropped.size),
             "segments": len(segments), "fit_sample_points": int(theta.size)}

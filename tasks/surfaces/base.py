@@ -74,12 +74,13 @@ class ReferenceSurface(abc.ABC):
 class ReducibleFit(abc.ABC):
     """A fit made of passes over *all* section points, each pass a sum of per-chunk partials.
 
-    The pipeline runs it without ever gathering the points: for each pass it calls
-    :meth:`partial` in one task per chunk of section points (map frame), sums the partials in a
-    tree with :meth:`combine`, and hands the total to :meth:`update`, which returns the next
-    state and whether the fit is done; :meth:`finish` builds the surface. States and partials
-    are small (control-point sized) and picklable. ``fit_in_memory`` runs the same sequence on
-    arrays in one process (tests, small jobs) and must give the same result up to rounding.
+    It can run without ever gathering the points: for each pass a caller calls :meth:`partial`
+    in one task per chunk of points (map frame), sums the partials in a tree with
+    :meth:`combine`, and hands the total to :meth:`update`, which returns the next state and
+    whether the fit is done; :meth:`finish` builds the surface. States and partials are small
+    (control-point sized) and picklable. ``fit_in_memory`` runs the same sequence on arrays in
+    one process and must give the same result up to rounding; the pipeline uses it on its
+    bounded sample of section points (``pipeline.stages.fit``).
     """
 
     @abc.abstractmethod

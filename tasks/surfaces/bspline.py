@@ -24,9 +24,10 @@ axis (``tasks.frame``):
   band); a region with no points at all keeps the spline closest to its initial segment.
 - **Points.** A point is used when |r - R(z)| <= ``outlier_m`` (0.3 m) about the initial profile
   R(z) (inner structures, pipes and platforms are dropped).
-- **Fit.** One pass of normal equations (linear least squares), solved per region by Cholesky
-  (``scipy.linalg.solve(assume_a="pos")``). The normal equations are sums over chunks of points
-  (:class:`BSplineFit`, a ``ReducibleFit``): the pipeline never gathers the points.
+- **Fit.** One pass of normal equations (linear least squares), solved per region by banded
+  Cholesky (``spline_basis.solve_penalised``). The normal equations are sums over chunks of points
+  (:class:`BSplineFit`, a ``ReducibleFit``), so a caller can stream the points; the pipeline
+  fits in memory on its bounded sample of section points (``pipeline.stages.fit``).
   One deviation, ``regate`` (default on): if the first pass dropped any point, a second pass
   applies the same gate about the first pass's surface instead of the initial profile. The
   gate about a surface of revolution cuts off the crests of a distortion larger than
@@ -48,15 +49,18 @@ from tasks._jit import ngjit
 from tasks.profile import Segment
 from tasks.surfaces.base import ReducibleFit, ReferenceSurface, flat_points
 from tasks.surfaces.spline_basis import (
+    DIFF_BLOCK,
     SplineGrid,
     SplineMoments,
     _add_moments,
+    _cell_at,
     _cell_basis,
     _contract,
+    _inline,
     _profile_at,
     _span_theta,
     _span_z,
-    _surface_at,
+    cell_coefficients,
     fit_profile_control,
     normal_equations,
     profile_table,
@@ -115,11 +119,12 @@ class BSplineSurface(ReferenceSurface):
             raise ValueError("all regions must have the same numbers of spans")
         self._regions = tuple(items)
         self._settings = dict(settings or {})
-        self._ctrl = np.ascontiguousarray(np.stack([g.ctrl for g in items]), dtype=np.float64)
         self._z0 = np.array([g.grid.z_min for g in items])
         self._inv_hv = np.array([1.0 / g.grid.h_z_m for g in items])
         self._bounds = np.array([g.grid.z_max for g in items[:-1]])
-        self._cz = np.ascontiguousarray(items[0].grid.z_coefficients())
+        #: each region's cells in power form (``spline_basis.cell_coefficients``)
+        self._coef = np.ascontiguousarray(np.stack([cell_coefficients(g.grid, g.ctrl)
+                                                    for g in items]))
 
     @classmethod
     def fit(cls, theta_rad: np.ndarray, z_m: np.ndarray, r_m: np.ndarray,
@@ -161,9 +166,24 @@ class BSplineSurface(ReferenceSurface):
         t, zz, shape = flat_points(theta_rad, z_m)
         out = [np.empty(t.size) for _ in range(3)]
         g = self._regions[0].grid
-        _evaluate_regions(t, zz, self._ctrl, self._cz, g.n_theta, 1.0 / g.h_theta_rad,
-                          self._z0, self._inv_hv, g.n_z, self._bounds, *out)
+        _evaluate_regions(t, zz, self._coef, g.n_theta, 1.0 / g.h_theta_rad, self._z0,
+                          self._inv_hv, g.n_z, self._bounds, *out)
         return out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape)
+
+    def difference(self, theta_rad: np.ndarray, z_m: np.ndarray, r_m: np.ndarray) -> np.ndarray:
+        """Signed normal difference (metres, positive = wearing), the base class's formula in
+        one fused pass; NaN where an input is NaN. The inputs broadcast."""
+        theta, z, r = np.broadcast_arrays(np.asarray(theta_rad, dtype=np.float64),
+                                          np.asarray(z_m, dtype=np.float64),
+                                          np.asarray(r_m, dtype=np.float64))
+        out = np.empty(theta.size)
+        g = self._regions[0].grid
+        _difference_regions(np.ascontiguousarray(theta).reshape(-1),
+                            np.ascontiguousarray(z).reshape(-1),
+                            np.ascontiguousarray(r).reshape(-1), self._coef, g.n_theta,
+                            1.0 / g.h_theta_rad, self._z0, self._inv_hv, g.n_z, self._bounds,
+                            out)
+        return out.reshape(theta.shape)
 
     def to_params(self) -> dict[str, Any]:
         """``{"method": "bspline", "settings": {...}, "regions": [BSplineRegion.to_dict()]}``."""
@@ -321,7 +341,7 @@ def _check_points(theta_rad: np.ndarray, z_m: np.ndarray, r_m: np.ndarray
 # kernels
 
 
-@ngjit
+@_inline
 def _region_of(bounds, z):  # pragma: no cover - compiled
     """``segment_index`` of one height: the number of bounds <= z."""
     k = 0
@@ -362,10 +382,28 @@ def _bspline_pass(theta, z, r, table, use_ctrl, ctrl, cz, n_u, inv_hu, z0, inv_h
 
 
 @ngjit
-def _evaluate_regions(theta, z, ctrl, cz, n_u, inv_hu, z0, inv_hv, n_v, bounds, r_out, dt_out,
+def _evaluate_regions(theta, z, coef, n_u, inv_hu, z0, inv_hv, n_v, bounds, r_out, dt_out,
                       dz_out):  # pragma: no cover - compiled
     for i in range(theta.size):
         k = _region_of(bounds, z[i])
-        r_out[i], dt_out[i], dz_out[i] = _surface_at(ctrl[k], cz, n_u, inv_hu, z0[k],
-                                                     inv_hv[k], n_v, theta[i], z[i])
+        r_out[i], dt_out[i], dz_out[i] = _cell_at(coef[k], n_u, inv_hu, z0[k], inv_hv[k], n_v,
+                                                  theta[i], z[i])
 
+
+@ngjit
+def _difference_regions(theta, z, r, coef, n_u, inv_hu, z0, inv_hv, n_v, bounds,
+                        out):  # pragma: no cover - compiled
+    # in blocks of DIFF_BLOCK points (see spline_basis)
+    rad = np.empty(DIFF_BLOCK)
+    d_theta = np.empty(DIFF_BLOCK)
+    d_z = np.empty(DIFF_BLOCK)
+    for start in range(0, theta.size, DIFF_BLOCK):
+        m = min(DIFF_BLOCK, theta.size - start)
+        for j in range(m):
+            i = start + j
+            k = _region_of(bounds, z[i])
+            rad[j], d_theta[j], d_z[j] = _cell_at(coef[k], n_u, inv_hu, z0[k], inv_hv[k],
+                                                  n_v, theta[i], z[i])
+        for j in range(m):
+            u = d_theta[j] / rad[j]
+            out[start + j] = (r[start + j] - rad[j]) / math.sqrt(1.0 + u * u + d_z[j] * d_z[j])

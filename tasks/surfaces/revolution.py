@@ -21,14 +21,26 @@ row per segment, bottom to top, columns ``TABLE_COLUMNS``:
 
 with p0..p3 = (radius, -, -, -), (radius_bottom, radius_top, -, -) or
 (center_z, center_r, tube_radius, sign). ``evaluate_offset_profile`` evaluates such a table with
-one fused numba kernel; ``offset_revolution_radius`` is the same ray formula in plain numpy for
-callers that bring their own rho(z) (strip surfaces, blended profiles).
+one fused numba kernel; ``offset_profile_difference`` gives the signed normal difference of
+points to such a table in one pass (the raster's per-point cost); ``offset_revolution_radius``
+is the same ray formula in plain numpy for callers that bring their own rho(z) (strip surfaces,
+blended profiles).
+
+Normal difference
+-----------------
+For r = R(theta, z) the first-order normal distance of (theta, z, r) is (r - R) / N with
+N = sqrt(1 + (R_theta / R)^2 + R_z^2) (``base.ReferenceSurface.difference``). Here
+R_theta / R = -Q / S and R_z = rho rho' / S, and S^2 + Q^2 = rho^2, so
+
+    N = rho sqrt(1 + rho'^2) / S,      difference = (r - R) S / (rho sqrt(1 + rho'^2)).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
+import numba
 import numpy as np
 
 from tasks._jit import ngjit
@@ -43,6 +55,35 @@ _PARAM_ORDER = {
 }
 #: same clamp of z - center_z as ``Segment.radius`` (keeps the torus slope finite at its poles)
 _TORUS_CLAMP = 1.0 - 1e-9
+
+# sin and cos of one angle for the per-point kernels: fdlibm's kernels on [-pi/4, pi/4] after a
+# Cody-Waite reduction by pi/2 (absolute error <= 2.3e-16 for |theta| up to ~1e5, against
+# libm's 1 ulp), without libm calls, about 4x faster than np.sin plus np.cos in numba
+_INV_PIO2 = 6.36619772367581382433e-01
+_PIO2_1 = 1.57079632673412561417e00    # the first 33 bits of pi/2: k * _PIO2_1 is exact
+_PIO2_1T = 6.07710050650619224932e-11  # pi/2 - _PIO2_1
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def sincos(theta):  # pragma: no cover - compiled
+    """(sin theta, cos theta) of a finite angle in radians (numba; see above)."""
+    kf = math.floor(theta * _INV_PIO2 + 0.5)
+    x = (theta - kf * _PIO2_1) - kf * _PIO2_1T
+    k = int(kf) & 3
+    z = x * x
+    sn = x + x * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+    cs = 1.0 - 0.5 * z + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6)))))
+    s = sn if (k & 1) == 0 else cs
+    c = cs if (k & 1) == 0 else sn
+    if k == 1 or k == 2:
+        c = -c
+    if k >= 2:
+        s = -s
+    return s, c
 
 
 def offset_revolution_radius(
@@ -139,9 +180,7 @@ def evaluate_offset_profile(
     R, dR_dtheta, dR_dz : arrays of the broadcast shape
         Metres, metres per radian, unitless. NaN where an input is NaN or the ray misses.
     """
-    table = np.ascontiguousarray(table, dtype=np.float64)
-    if table.ndim != 2 or table.shape[1] != len(TABLE_COLUMNS) or table.shape[0] == 0:
-        raise ValueError(f"segment table has shape {table.shape}, expected (n>0, 9)")
+    table = _check_table(table)
     theta, z = np.broadcast_arrays(
         np.asarray(theta_rad, dtype=np.float64), np.asarray(z_m, dtype=np.float64)
     )
@@ -185,8 +224,7 @@ def _evaluate_offset_profile(theta, z, table, radius, d_theta, d_z):  # pragma: 
             drho = -table[k, 6] * dz / root
         a = table[k, 7]
         b = table[k, 8]
-        c = np.cos(th)
-        s = np.sin(th)
+        s, c = sincos(th)
         p = a * c + b * s
         q = a * s - b * c
         disc = rho * rho - q * q
@@ -200,3 +238,82 @@ def _evaluate_offset_profile(theta, z, table, radius, d_theta, d_z):  # pragma: 
         radius[i] = r
         d_theta[i] = -q * r / sq
         d_z[i] = rho * drho / sq
+
+
+def offset_profile_difference(
+    theta_rad: np.ndarray, z_m: np.ndarray, r_m: np.ndarray, table: np.ndarray
+) -> np.ndarray:
+    """Signed normal difference (metres, positive = wearing) of points to a ``segment_table``.
+
+    Parameters
+    ----------
+    theta_rad, z_m, r_m : arrays
+        Points in the map frame (radians, metres, metres); they broadcast.
+    table : np.ndarray
+        A ``segment_table`` (one row per segment, bottom to top).
+
+    Returns
+    -------
+    np.ndarray
+        (r - R) / sqrt(1 + (R_theta / R)^2 + R_z^2) (module docstring), of the broadcast shape;
+        NaN where an input is NaN or the ray misses.
+    """
+    table = _check_table(table)
+    theta, z, r = np.broadcast_arrays(
+        np.asarray(theta_rad, dtype=np.float64),
+        np.asarray(z_m, dtype=np.float64),
+        np.asarray(r_m, dtype=np.float64),
+    )
+    shape = theta.shape
+    out = np.empty(theta.size)
+    _offset_profile_difference(
+        np.ascontiguousarray(theta).reshape(-1), np.ascontiguousarray(z).reshape(-1),
+        np.ascontiguousarray(r).reshape(-1), table, out,
+    )
+    return out.reshape(shape)
+
+
+def _check_table(table: np.ndarray) -> np.ndarray:
+    table = np.ascontiguousarray(table, dtype=np.float64)
+    if table.ndim != 2 or table.shape[1] != len(TABLE_COLUMNS) or table.shape[0] == 0:
+        raise ValueError(f"segment table has shape {table.shape}, expected (n>0, 9)")
+    return table
+
+
+@ngjit
+def _offset_profile_difference(theta, z, r, table, out):  # pragma: no cover - compiled
+    last = table.shape[0] - 1
+    for i in range(theta.size):
+        zi = z[i]
+        th = theta[i]
+        if not (np.isfinite(zi) and np.isfinite(th)):
+            out[i] = np.nan
+            continue
+        k = 0
+        while k < last and zi >= table[k, 2]:
+            k += 1
+        row = table[k]
+        kind = row[0]
+        if kind == 0.0:
+            rho = row[3]
+            drho = 0.0
+        elif kind == 1.0:
+            drho = (row[4] - row[3]) / (row[2] - row[1])
+            rho = row[3] + drho * (zi - row[1])
+        else:
+            tube = row[5]
+            lim = tube * _TORUS_CLAMP
+            dz = min(max(zi - row[3], -lim), lim)
+            root = np.sqrt(tube * tube - dz * dz)
+            rho = row[4] + row[6] * root
+            drho = -row[6] * dz / root
+        a = row[7]
+        b = row[8]
+        s, c = sincos(th)
+        q = a * s - b * c
+        disc = rho * rho - q * q
+        if disc > 0.0:
+            sq = np.sqrt(disc)
+            out[i] = (r[i] - (a * c + b * s + sq)) * sq / (rho * np.sqrt(1.0 + drho * drho))
+        else:
+            out[i] = np.nan

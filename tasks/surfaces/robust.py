@@ -53,6 +53,11 @@ Beyond the paper. The reference radius is R(theta, z) = R0(z) + c(theta, z):
   from its normal equations. The fit stops when no control point moved by more than ``tol_m``
   (0.1 mm) in a fine pass after the first, or after ``max_passes`` (12): 6-7 passes on a
   furnace-like wall, 7-12 on the ``paper-*`` walls (the 0.5 m sine converges slowest).
+  Fitted in memory (:meth:`RobustFit.fit_in_memory`, the pipeline's way) on more than
+  2 x ``COARSE_POINTS`` points, the coarse stage sees every k-th point, k = n // COARSE_POINTS:
+  its grid has a quarter of the fine grid's control points, so as many points per control
+  point as the fine stage has (on the 20 M point furnace's 1.09 M point sample, k = 4: the
+  3 coarse passes cost a quarter, the fit 20 % less, and the reference moves by 0.01 mm RMS).
 - **Points**: those with |e| <= ``outlier_m`` (0.3 m) about R0 in pass 0 and about the previous
   surface after (inner structures are dropped; the crests of a distortion larger than the gate
   come back in pass 1).
@@ -71,17 +76,19 @@ from tasks._jit import ngjit
 from tasks.profile import Segment, segments_from_dicts
 from tasks.surfaces.base import ReducibleFit, ReferenceSurface, flat_points
 from tasks.surfaces.spline_basis import (
+    DIFF_BLOCK,
     SplineGrid,
     SplineMoments,
     _add_moments,
+    _cell_at,
     _cell_basis,
     _contract,
     _inline,
     _profile_at,
     _span_theta,
     _span_z,
-    _surface_at,
     accumulate_moments,
+    cell_coefficients,
     evaluate_profile_table,
     evaluate_spline,
     normal_equations,
@@ -96,6 +103,8 @@ DEFAULT_LAMBDA = 1e-4
 DEFAULT_OUTLIER_M = 0.3
 DEFAULT_MAX_PASSES = 12
 DEFAULT_COARSE_PASSES = 3
+#: in memory, the coarse stage sees every k-th point, k = n // COARSE_POINTS (at least 1)
+COARSE_POINTS = 250_000
 DEFAULT_TOL_M = 1e-4
 MIN_SPANS = 4
 #: bins of the |residual| histogram (square-root spaced over [0, outlier_m])
@@ -177,7 +186,7 @@ class RobustSurface(ReferenceSurface):
                              f"{(grid.m_theta, grid.m_z)} grid")
         self._grid = grid
         self._ctrl = ctrl
-        self._cz = np.ascontiguousarray(grid.z_coefficients())
+        self._coef = cell_coefficients(grid, ctrl)   # the cells in power form
         self._info = dict(info or {})
 
     @classmethod
@@ -244,9 +253,23 @@ class RobustSurface(ReferenceSurface):
         t, zz, shape = flat_points(theta_rad, z_m)
         out = [np.empty(t.size) for _ in range(3)]
         g = self._grid
-        _evaluate_robust(t, zz, self._table, self._ctrl, self._cz, g.n_theta,
-                         1.0 / g.h_theta_rad, g.z_min, 1.0 / g.h_z_m, g.n_z, *out)
+        _evaluate_robust(t, zz, self._table, self._coef, g.n_theta, 1.0 / g.h_theta_rad,
+                         g.z_min, 1.0 / g.h_z_m, g.n_z, *out)
         return out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape)
+
+    def difference(self, theta_rad: np.ndarray, z_m: np.ndarray, r_m: np.ndarray) -> np.ndarray:
+        """Signed normal difference (metres, positive = wearing), the base class's formula in
+        one fused pass; NaN where an input is NaN. The inputs broadcast."""
+        theta, z, r = np.broadcast_arrays(np.asarray(theta_rad, dtype=np.float64),
+                                          np.asarray(z_m, dtype=np.float64),
+                                          np.asarray(r_m, dtype=np.float64))
+        out = np.empty(theta.size)
+        g = self._grid
+        _difference_robust(np.ascontiguousarray(theta).reshape(-1),
+                           np.ascontiguousarray(z).reshape(-1),
+                           np.ascontiguousarray(r).reshape(-1), self._table, self._coef,
+                           g.n_theta, 1.0 / g.h_theta_rad, g.z_min, 1.0 / g.h_z_m, g.n_z, out)
+        return out.reshape(theta.shape)
 
     def profile(self, z_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The continuous profile R0(z) (metres) and dR0/dz."""
@@ -374,6 +397,8 @@ class RobustFit(ReducibleFit):
         #: the grids of stage 0 (coarse) and stage 1 (the fitted surface's)
         self.grids = (coarse, grid)
         self._table = continuous_profile(segs)
+        #: stride of the coarse stage's points (``fit_in_memory``; 1 through the passes)
+        self.coarse_stride = 1
 
     def start(self) -> RobustState:
         """Pass 0: the profile alone as the reference, all weights 1, on the coarse grid (the
@@ -405,6 +430,25 @@ class RobustFit(ReducibleFit):
     def combine(self, a: RobustPartial, b: RobustPartial) -> RobustPartial:
         """Elementwise sum."""
         return a + b
+
+    def fit_in_memory(self, theta_rad: np.ndarray, z_m: np.ndarray, r_m: np.ndarray,
+                      *, chunk: int = 250_000, max_passes: int = 50,
+                      coarse_points: int = COARSE_POINTS) -> RobustSurface:
+        """The passes on arrays in one process; the coarse stage sees every k-th point,
+        k = max(1, n // ``coarse_points``) (module docstring), the fine stage all of them."""
+        self.coarse_stride = max(1, int(theta_rad.size) // max(int(coarse_points), 1))
+        state = self.start()
+        for _ in range(max_passes):
+            k = self.coarse_stride if state.stage == 0 else 1
+            theta, z, r = theta_rad[::k], z_m[::k], r_m[::k]
+            total = None
+            for s in range(0, max(theta.size, 1), chunk):
+                part = self.partial(state, theta[s:s + chunk], z[s:s + chunk], r[s:s + chunk])
+                total = part if total is None else self.combine(total, part)
+            state, done = self.update(state, total)
+            if done:
+                break
+        return self.finish(state)
 
     def update(self, state: RobustState, total: RobustPartial) -> tuple[RobustState, bool]:
         """Solve the pass, set the next pass's scale and stage, test convergence."""
@@ -448,6 +492,7 @@ class RobustFit(ReducibleFit):
                 "converged": bool(fine_passes >= 2 and state.change_m < self.tol_m),
                 "coarse_passes": state.pass_index - fine_passes,
                 "coarse_spans": [self.grids[0].n_theta, self.grids[0].n_z],
+                "coarse_stride": self.coarse_stride,
                 "last_change_m": None if not math.isfinite(state.change_m)
                 else float(state.change_m),
                 "scale_m": float(state.scale_m), "n_points": state.n_points,
@@ -585,11 +630,32 @@ def _robust_pass(theta, z, r, table, cz, grid, ref, use_ref, anchor, use_anchor,
 
 
 @ngjit
-def _evaluate_robust(theta, z, table, ctrl, cz, n_u, inv_hu, z0, inv_hv, n_v, r_out, dt_out,
+def _evaluate_robust(theta, z, table, coef, n_u, inv_hu, z0, inv_hv, n_v, r_out, dt_out,
                      dz_out):  # pragma: no cover - compiled
     for i in range(theta.size):
-        c, ct, cdz = _surface_at(ctrl, cz, n_u, inv_hu, z0, inv_hv, n_v, theta[i], z[i])
+        c, ct, cdz = _cell_at(coef, n_u, inv_hu, z0, inv_hv, n_v, theta[i], z[i])
         r0, d0 = _profile_at(table, z[i])
         r_out[i] = r0 + c
         dt_out[i] = ct
         dz_out[i] = d0 + cdz
+
+
+@ngjit
+def _difference_robust(theta, z, r, table, coef, n_u, inv_hu, z0, inv_hv, n_v,
+                       out):  # pragma: no cover - compiled
+    # in blocks of DIFF_BLOCK points (see spline_basis)
+    rad = np.empty(DIFF_BLOCK)
+    d_theta = np.empty(DIFF_BLOCK)
+    d_z = np.empty(DIFF_BLOCK)
+    for start in range(0, theta.size, DIFF_BLOCK):
+        m = min(DIFF_BLOCK, theta.size - start)
+        for j in range(m):
+            i = start + j
+            c, ct, cdz = _cell_at(coef, n_u, inv_hu, z0, inv_hv, n_v, theta[i], z[i])
+            r0, d0 = _profile_at(table, z[i])
+            rad[j] = r0 + c
+            d_theta[j] = ct
+            d_z[j] = d0 + cdz
+        for j in range(m):
+            u = d_theta[j] / rad[j]
+            out[start + j] = (r[start + j] - rad[j]) / math.sqrt(1.0 + u * u + d_z[j] * d_z[j])

@@ -16,6 +16,14 @@ clamped (open) and uniform: ``n_z`` spans of width h_z over [z_min, z_max], knot
 s .. s + 3. Outside [z_min, z_max] the end span's polynomial is extended (s clamped to
 0 .. n_z - 1, t outside [0, 1]). Control points are stored as ``ctrl[i_theta, i_z]``.
 
+Evaluation per cell
+-------------------
+The surfaces' ``evaluate`` and ``difference`` (the raster's per-point cost) use each cell's
+bicubic in power form, S = sum_pq A[p, q] t_u^p t_v^q (:func:`cell_coefficients`, 16 numbers a
+cell, computed once per surface): a point costs two Horner schemes (value and both derivatives)
+instead of the 4 + 4 basis functions and the 16 control points of :func:`evaluate_spline`,
+which gives the same values to rounding (1e-15 m); 30 % less time per point.
+
 Normal equations without gathering points
 -----------------------------------------
 In one cell (span pair) the basis functions are cubics in the local (t_u, t_v), so every entry of
@@ -41,7 +49,6 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-import scipy.linalg
 from numpy.polynomial import polynomial as P
 
 from tasks._jit import ngjit
@@ -52,6 +59,10 @@ from tasks.profile import Segment
 _inline = numba.njit(nogil=True, cache=True, inline="always")
 
 TWO_PI = 2.0 * math.pi
+#: points per block of the fused difference kernels (L1-resident buffers: the surfaces of a
+#: block first, then the divisions and square roots in a short loop whose iterations overlap;
+#: at the end of the long evaluation loop their latency was a third of its time)
+DIFF_BLOCK = 256
 #: highest power of a local coordinate in the cell moments (products of two cubics)
 MOMENT_ORDER = 7
 #: the uniform cubic B-spline's four pieces in a span, rows k = 0..3, columns t^0..t^3
@@ -399,6 +410,53 @@ def _add_moments(m, v, su, sv, tu, tv, w, wy):  # pragma: no cover - compiled
         a *= tu
 
 
+@_inline
+def _cell_at(coef, n_u, inv_hu, z0, inv_hv, n_v, theta, z):  # pragma: no cover - compiled
+    """S, dS/dtheta, dS/dz at one point from :func:`cell_coefficients` (NaN in, NaN out)."""
+    if not (math.isfinite(theta) and math.isfinite(z)):
+        return math.nan, math.nan, math.nan
+    su, tu = _span_theta(theta, n_u, inv_hu)
+    sv, tv = _span_z(z, z0, inv_hv, n_v)
+    a = coef[su, sv]
+    r0 = a[0, 0] + tv * (a[0, 1] + tv * (a[0, 2] + tv * a[0, 3]))
+    r1 = a[1, 0] + tv * (a[1, 1] + tv * (a[1, 2] + tv * a[1, 3]))
+    r2 = a[2, 0] + tv * (a[2, 1] + tv * (a[2, 2] + tv * a[2, 3]))
+    r3 = a[3, 0] + tv * (a[3, 1] + tv * (a[3, 2] + tv * a[3, 3]))
+    e0 = a[0, 1] + tv * (2.0 * a[0, 2] + 3.0 * tv * a[0, 3])
+    e1 = a[1, 1] + tv * (2.0 * a[1, 2] + 3.0 * tv * a[1, 3])
+    e2 = a[2, 1] + tv * (2.0 * a[2, 2] + 3.0 * tv * a[2, 3])
+    e3 = a[3, 1] + tv * (2.0 * a[3, 2] + 3.0 * tv * a[3, 3])
+    val = r0 + tu * (r1 + tu * (r2 + tu * r3))
+    d_u = r1 + tu * (2.0 * r2 + 3.0 * tu * r3)
+    d_v = e0 + tu * (e1 + tu * (e2 + tu * e3))
+    return val, d_u * inv_hu, d_v * inv_hv
+
+
+def cell_coefficients(grid: SplineGrid, ctrl: np.ndarray) -> np.ndarray:
+    """Each cell's bicubic in power form: ``A[s_u, s_v, p, q]`` with S = sum A t_u^p t_v^q.
+
+    Parameters
+    ----------
+    grid : SplineGrid
+    ctrl : (m_theta, m_z) array
+        Control points ``ctrl[i_theta, i_z]`` (metres).
+
+    Returns
+    -------
+    (n_theta, n_z, 4, 4) float64 array; t_u, t_v are the local coordinates of
+    :func:`evaluate_spline` (outside [0, 1] past the z ends: the end cells' polynomials).
+    """
+    ctrl = np.asarray(ctrl, dtype=np.float64)
+    if ctrl.shape != (grid.m_theta, grid.m_z):
+        raise ValueError(f"control points of shape {ctrl.shape} for a grid of "
+                         f"{(grid.m_theta, grid.m_z)}")
+    iu = (np.arange(grid.n_theta)[:, None] + np.arange(-1, 3)) % grid.n_theta
+    iv = np.arange(grid.n_z)[:, None] + np.arange(4)
+    block = ctrl[iu[:, None, :, None], iv[None, :, None, :]]   # (n_u, n_v, 4, 4)
+    return np.ascontiguousarray(np.einsum("ap,uvab,vbq->uvpq", THETA_COEF, block,
+                                          grid.z_coefficients()))
+
+
 # ---------------------------------------------------------------------------------------------
 # array kernels and their wrappers
 
@@ -567,7 +625,9 @@ def solve_penalised(grid: SplineGrid, ne: NormalEquations, n_points: float, lam:
                     prior: np.ndarray | None = None) -> np.ndarray:
     """Control points minimising the data term plus n lambda / (m_u m_v) times the penalty.
 
-    Solved by banded Cholesky (LAPACK ``pbsv`` through ``scipy.linalg.solveh_banded``).
+    Solved by banded Cholesky (:func:`solve_band_cholesky`, single-threaded numba: LAPACK's
+    ``pbsv`` through a multi-threaded OpenBLAS took 0.6 s instead of 3 ms for the robust
+    fit's 950 unknowns on a busy two-core machine, as its threads wait for each other).
 
     Parameters
     ----------
@@ -593,21 +653,80 @@ def solve_penalised(grid: SplineGrid, ne: NormalEquations, n_points: float, lam:
     _add_penalty_band(ab, du.T @ du, dv.T @ dv, grid.m_theta, grid.m_z,
                       penalty_weight(grid, n_points, lam))
     if n_points > 0:
-        try:
-            x = scipy.linalg.solveh_banded(ab, ne.b, lower=True, check_finite=False)
-            if np.all(np.isfinite(x)):
-                return control_from_vector(grid, x)
-        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
-            pass
+        x = solve_band_cholesky(ab, ne.b)
+        if x is not None and np.all(np.isfinite(x)):
+            return control_from_vector(grid, x)
     if prior is None:
         raise np.linalg.LinAlgError("penalised spline system is singular and no prior is given")
     if not n_points > 0:
         return np.array(prior, dtype=np.float64, copy=True)
     ridge = 1e-9 * max(float(np.mean(ne.ab[0])), 1e-300)
     ab[0] += ridge
-    x = scipy.linalg.solveh_banded(ab, ne.b + ridge * vector_from_control(grid, prior),
-                                   lower=True, check_finite=False)
+    x = solve_band_cholesky(ab, ne.b + ridge * vector_from_control(grid, prior))
+    if x is None:
+        raise np.linalg.LinAlgError("penalised spline system is singular even with a ridge")
     return control_from_vector(grid, x)
+
+
+@ngjit
+def _band_cholesky_solve(lt, x):  # pragma: no cover - compiled
+    """In place: ``lt[j, d]`` = A[j + d, j] becomes L[j + d, j] (A = L L^T), ``x`` the
+    solution; False (and garbage) when A is not positive definite."""
+    n, w = lt.shape
+    kd = w - 1
+    for j in range(n):
+        d = lt[j, 0]
+        if not d > 0.0:
+            return False
+        d = math.sqrt(d)
+        lt[j, 0] = d
+        m = min(kd, n - 1 - j)
+        inv = 1.0 / d
+        for i in range(1, m + 1):
+            lt[j, i] *= inv
+        for k in range(1, m + 1):
+            lk = lt[j, k]
+            if lk == 0.0:
+                continue
+            row = lt[j + k]
+            for i in range(k, m + 1):
+                row[i - k] -= lt[j, i] * lk
+    for j in range(n):           # L y = b
+        yj = x[j] / lt[j, 0]
+        x[j] = yj
+        m = min(kd, n - 1 - j)
+        for i in range(1, m + 1):
+            x[j + i] -= lt[j, i] * yj
+    for j in range(n - 1, -1, -1):   # L^T x = y
+        m = min(kd, n - 1 - j)
+        acc = x[j]
+        for i in range(1, m + 1):
+            acc -= lt[j, i] * x[j + i]
+        x[j] = acc / lt[j, 0]
+    return True
+
+
+def solve_band_cholesky(ab: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """Solve A x = b, A symmetric positive definite in LAPACK lower band storage
+    (``ab[d, k] = A[k + d, k]``), by Cholesky; None when A is not positive definite.
+
+    Parameters
+    ----------
+    ab : (kd + 1, n) float64 array
+        The lower band of A (not modified).
+    b : (n,) float64 array
+        Right-hand side.
+
+    Returns
+    -------
+    (n,) float64 array, or None.
+    """
+    ab = np.asarray(ab, dtype=np.float64)
+    if ab.ndim != 2 or b.shape != (ab.shape[1],):
+        raise ValueError(f"band of shape {ab.shape} for a right-hand side of shape {b.shape}")
+    lt = np.array(ab.T, dtype=np.float64, order="C", copy=True)
+    x = np.array(b, dtype=np.float64, copy=True)
+    return x if _band_cholesky_solve(lt, x) else None
 
 
 @ngjit

@@ -77,7 +77,8 @@ from tasks._jit import ngjit
 from tasks.profile import Segment
 from tasks.surfaces.base import ReferenceSurface
 from tasks.surfaces.nominal import FittedSegment, fit_segment, select_segment_points
-from tasks.surfaces.revolution import segment_table
+from tasks.surfaces.revolution import segment_table, sincos
+from tasks.surfaces.spline_basis import _inline
 
 logger = logging.getLogger(__name__)
 
@@ -170,9 +171,9 @@ def _check_layout(n_strips: int, overlap: float) -> None:
 # kernels
 
 
-@ngjit
-def _ray(tables, k, j, c, s, zi):  # pragma: no cover - compiled
-    """R, dR/dtheta, dR/dz of strip k's segment j at cos(theta) = c, sin(theta) = s, height zi."""
+@_inline
+def _rho(tables, k, j, zi):  # pragma: no cover - compiled
+    """rho and d rho / dz of strip k's segment j about its own axis at height zi."""
     kind = tables[k, j, 0]
     if kind == 0.0:
         rho = tables[k, j, 3]
@@ -187,6 +188,13 @@ def _ray(tables, k, j, c, s, zi):  # pragma: no cover - compiled
         root = np.sqrt(tube * tube - dz * dz)
         rho = tables[k, j, 4] + tables[k, j, 6] * root
         drho = -tables[k, j, 6] * dz / root
+    return rho, drho
+
+
+@_inline
+def _ray(tables, k, j, c, s, zi):  # pragma: no cover - compiled
+    """R, dR/dtheta, dR/dz of strip k's segment j at cos(theta) = c, sin(theta) = s, height zi."""
+    rho, drho = _rho(tables, k, j, zi)
     a = tables[k, j, 7]
     b = tables[k, j, 8]
     p = a * c + b * s
@@ -199,7 +207,22 @@ def _ray(tables, k, j, c, s, zi):  # pragma: no cover - compiled
     return r, -q * r / sq, rho * drho / sq
 
 
-@ngjit
+@_inline
+def _ray_difference(tables, k, j, c, s, zi, ri):  # pragma: no cover - compiled
+    """Normal difference of (theta, zi, ri) to strip k's segment j: (r - R) / N with
+    N = sqrt(1 + (R_theta / R)^2 + R_z^2) = rho sqrt(1 + rho'^2) / S (``revolution``)."""
+    rho, drho = _rho(tables, k, j, zi)
+    a = tables[k, j, 7]
+    b = tables[k, j, 8]
+    q = a * s - b * c
+    disc = rho * rho - q * q
+    if not disc > 0.0:
+        return np.nan
+    sq = np.sqrt(disc)
+    return (ri - (a * c + b * s + sq)) * sq / (rho * np.sqrt(1.0 + drho * drho))
+
+
+@_inline
 def _locate(th, zi, tables, overlap):  # pragma: no cover - compiled
     """Segment row j, strips a and b, weight of b and its theta derivative at (th, zi)."""
     n_strips = tables.shape[0]
@@ -207,7 +230,9 @@ def _locate(th, zi, tables, overlap):  # pragma: no cover - compiled
     j = 0
     while j < n_seg - 1 and zi >= tables[0, j, 2]:
         j += 1
-    u = (th % (2.0 * np.pi)) * (n_strips / (2.0 * np.pi)) - 0.5
+    if not 0.0 <= th < 2.0 * np.pi:   # the map frame's angles are; others are wrapped
+        th = th % (2.0 * np.pi)
+    u = th * (n_strips / (2.0 * np.pi)) - 0.5
     fa = np.floor(u)
     t = u - fa
     a = int(fa) % n_strips
@@ -229,15 +254,13 @@ def _strip_difference(theta, z, r, tables, overlap, out):  # pragma: no cover - 
             out[i] = np.nan
             continue
         j, a, b, w_b, _ = _locate(th, zi, tables, overlap)
-        c = np.cos(th)
-        s = np.sin(th)
+        s, c = sincos(th)
+        ri = r[i]
         acc = 0.0
         if w_b < 1.0:
-            ra, ta, za = _ray(tables, a, j, c, s, zi)
-            acc += (1.0 - w_b) * (r[i] - ra) / np.sqrt(1.0 + (ta / ra) ** 2 + za * za)
+            acc += (1.0 - w_b) * _ray_difference(tables, a, j, c, s, zi, ri)
         if w_b > 0.0:
-            rb, tb, zb = _ray(tables, b, j, c, s, zi)
-            acc += w_b * (r[i] - rb) / np.sqrt(1.0 + (tb / rb) ** 2 + zb * zb)
+            acc += w_b * _ray_difference(tables, b, j, c, s, zi, ri)
         out[i] = acc
 
 
@@ -252,8 +275,7 @@ def _strip_evaluate(theta, z, tables, overlap, radius, d_theta, d_z):  # pragma:
             d_z[i] = np.nan
             continue
         j, a, b, w_b, dw = _locate(th, zi, tables, overlap)
-        c = np.cos(th)
-        s = np.sin(th)
+        s, c = sincos(th)
         if w_b <= 0.0:
             radius[i], d_theta[i], d_z[i] = _ray(tables, a, j, c, s, zi)
         elif w_b >= 1.0:

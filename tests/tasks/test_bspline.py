@@ -357,3 +357,83 @@ def test_difference_is_signed_along_the_normal(paper_large_fit):
     d = paper_large_fit.difference(t, z, ref + 0.02)
     assert np.all(d > 0)
     assert np.all(d <= 0.02)
+
+
+def _difference_points(rng, n, z_lo, z_hi, radius):
+    theta = rng.uniform(-1.0, 7.5, n)
+    z = rng.uniform(z_lo, z_hi, n)
+    r = radius(theta, z) + rng.normal(0.0, 0.05, n)
+    theta[::97] = np.nan
+    z[5::101] = np.nan
+    r[7::89] = np.nan
+    return theta, z, r
+
+
+@pytest.mark.parametrize("n", [1, 255, 1003])
+def test_fused_difference_is_the_base_formula(n):
+    """``BSplineSurface.difference`` (fused, in blocks of 256 points) against the interface's
+    formula from ``evaluate``, over three regions with their own control points, heights past
+    the ends, NaN inputs."""
+    from tasks.surfaces.base import ReferenceSurface
+    from tasks.surfaces.bspline import BSplineRegion
+
+    rng = np.random.default_rng(n)
+    regions = []
+    for seg in KINKED:
+        grid = SplineGrid(8, 5, seg.z_min, seg.z_max)
+        ctrl = 6.0 + rng.normal(0.0, 0.1, (grid.m_theta, grid.m_z))
+        regions.append(BSplineRegion(grid, ctrl, 1, 0.0))
+    surface = BSplineSurface(regions)
+    theta, z, r = _difference_points(rng, n, -1.0, 11.0,
+                                     lambda t, zz: surface.evaluate(t, zz)[0])
+    got = surface.difference(theta, z, r)
+    want = ReferenceSurface.difference(surface, theta, z, r)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert surface.difference(np.linspace(0, 1, 3)[:, None], np.array([1.0, 9.0]), 6.0).shape \
+        == (3, 2)
+
+
+@pytest.mark.parametrize(("n", "kd"), [(1, 0), (7, 6), (13, 5), (101, 31)])
+def test_band_cholesky_solves_like_a_dense_solver(n, kd):
+    from tasks.surfaces.spline_basis import solve_band_cholesky
+
+    rng = np.random.default_rng(n)
+    ab = np.zeros((kd + 1, n))
+    ab[0] = 2.0 * kd + 1.5
+    for d in range(1, kd + 1):
+        ab[d, :n - d] = rng.uniform(-1.0, 1.0, n - d)
+    dense = np.zeros((n, n))
+    for d in range(kd + 1):
+        i = np.arange(n - d)
+        dense[i + d, i] = ab[d, :n - d]
+        dense[i, i + d] = ab[d, :n - d]
+    b = rng.normal(size=n)
+    keep = ab.copy()
+    x = solve_band_cholesky(ab, b)
+    np.testing.assert_allclose(x, np.linalg.solve(dense, b), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(ab, keep)   # the band is not overwritten
+    ab[0, n // 2] = -1.0                      # not positive definite
+    assert solve_band_cholesky(ab, b) is None
+
+
+@pytest.mark.parametrize(("n_theta", "n_z"), [(4, 1), (7, 3), (38, 22)])
+def test_cells_in_power_form_evaluate_like_the_basis(n_theta, n_z):
+    """``cell_coefficients`` + the surfaces' kernels against ``evaluate_spline`` (basis functions
+    and control points): values and both derivatives, any angle, heights past both ends."""
+    from tasks.surfaces.bspline import BSplineRegion
+    from tasks.surfaces.spline_basis import cell_coefficients
+
+    grid = SplineGrid(n_theta, n_z, 1.0, 4.0)
+    rng = np.random.default_rng(n_theta)
+    ctrl = 5.0 + rng.normal(size=(grid.m_theta, grid.m_z))
+    assert cell_coefficients(grid, ctrl).shape == (n_theta, n_z, 4, 4)
+    kt, kz = grid.knots_theta(), grid.knots_z()[3:-3]   # on the knots too
+    theta = np.concatenate([rng.uniform(-7.0, 13.0, 301), kt, rng.uniform(0.0, 7.0, kz.size)])
+    z = np.concatenate([rng.uniform(0.3, 4.6, 301), rng.uniform(1.0, 4.0, kt.size), kz])
+    surface = BSplineSurface([BSplineRegion(grid, ctrl, 1, 0.0)])
+    for got, want in zip(surface.evaluate(theta, z), evaluate_spline(grid, ctrl, theta, z),
+                         strict=True):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-11)
+    with pytest.raises(ValueError, match="control points"):
+        cell_coefficients(grid, ctrl[:, :-1])

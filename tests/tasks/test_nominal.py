@@ -433,3 +433,59 @@ def test_model_jacobians_match_central_differences(k):
         dp[j] = h
         fd = (model.residuals(p0 + dp) - model.residuals(p0 - dp)) / (2 * h)
         np.testing.assert_allclose(jac[:, j], fd, rtol=1e-6, atol=1e-8)
+
+
+def test_sincos_matches_libm_to_rounding():
+    """The kernels' own sin/cos (fdlibm polynomials after a reduction by pi/2) against math."""
+    from numba import njit
+
+    from tasks.surfaces.revolution import sincos
+
+    @njit
+    def both(theta, s_out, c_out):
+        for i in range(theta.size):
+            s_out[i], c_out[i] = sincos(theta[i])
+
+    k = np.arange(-8, 9)
+    theta = np.concatenate([
+        np.random.default_rng(7).uniform(0.0, TWO_PI, 20_001),
+        np.linspace(-40.0, 40.0, 8_003),
+        k * (np.pi / 4), np.nextafter(k * (np.pi / 4), np.inf), [np.nextafter(TWO_PI, 0.0), 0.0],
+    ])
+    s = np.empty_like(theta)
+    c = np.empty_like(theta)
+    both(theta, s, c)
+    want_s = np.array([math.sin(t) for t in theta])
+    want_c = np.array([math.cos(t) for t in theta])
+    assert np.max(np.abs(s - want_s)) <= 4.5e-16
+    assert np.max(np.abs(c - want_c)) <= 4.5e-16
+
+
+def test_fused_difference_is_the_base_formula():
+    """``NominalSurface.difference`` (one fused kernel) against the interface's formula from
+    ``evaluate``: every segment kind, heights past the profile, angles outside [0, 2 pi), NaN
+    inputs and rays that miss; 1003 points (no block size divides it)."""
+    from tasks.surfaces.base import ReferenceSurface
+
+    rng = np.random.default_rng(11)
+    surface = NominalSurface([FittedSegment(s, o, 0.0, 1, True) for s, o in zip(FURNACE, OFFSETS,
+                                                                                  strict=True)])
+    n = 1003
+    z = rng.uniform(-2.0, 24.0, n)
+    theta = rng.uniform(-1.0, 7.5, n)
+    r = surface.evaluate(theta, z)[0] + rng.normal(0.0, 0.05, n)
+    theta[::97] = np.nan
+    z[5::101] = np.nan
+    r[7::89] = np.nan
+    got = surface.difference(theta, z, r)
+    want = ReferenceSurface.difference(surface, theta, z, r)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    assert np.isnan(got).sum() > 25
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+    # a ray that misses (the map axis outside the offset surface) is NaN, as evaluate's
+    miss = NominalSurface([FittedSegment(Segment("cylinder", 0.0, 1.0, {"radius": 1.0}),
+                                         (0.0, 2.0), 0.0, 1, True)])
+    assert np.isnan(miss.difference(np.array([0.0]), np.array([0.5]), np.array([1.0])))[0]
+    # broadcasting keeps the shape
+    assert surface.difference(np.linspace(0, 1, 3)[:, None], np.array([1.0, 9.0]), 6.0).shape \
+        == (3, 2)

@@ -165,6 +165,24 @@ def test_recovers_patch_depths(large_with_patches, robust_large):
     assert float(np.median(np.abs(err_plain))) > 3 * float(np.median(np.abs(err)))
 
 
+def test_coarse_stage_on_every_kth_point_keeps_the_fit(large_with_patches, robust_large):
+    """In memory on many points the coarse stage sees every k-th: on the paper's wall with
+    k = 4 the patches are recovered as well, and the surface is the full coarse stage's to a
+    hundredth of the 3 mm noise."""
+    th, zz, r, smooth, depth, core = large_with_patches
+    assert robust_large.info["coarse_stride"] == 1   # 250 k points: below 2 x COARSE_POINTS
+    fast = RobustSurface.reducible(PAPER).fit_in_memory(th, zz, r, coarse_points=th.size // 4)
+    assert fast.info["coarse_stride"] == 4
+    assert fast.info["coarse_passes"] == 3
+    res = r - fast.evaluate(th, zz)[0]
+    err = patch_errors(res, core)
+    assert float(np.median(np.abs(err))) <= 0.003
+    assert float(np.max(np.abs(err))) < 0.008
+    assert float(np.mean(np.abs(res[depth == 0]) > 0.01)) < 0.005
+    moved = fast.evaluate(th, zz)[0] - robust_large.evaluate(th, zz)[0]
+    assert 0.0 < float(np.sqrt(np.mean(moved**2))) < 3e-5   # measured 3 um
+
+
 def test_huber_option_also_fits():
     th, zz, r, smooth, depth, core = paper_points(0.1, side=300, patches=True, seed=3)
     surf = RobustSurface.fit(th, zz, r, PAPER, weight="huber")
@@ -342,3 +360,44 @@ def test_nan_points_are_skipped():
     assert dirty.info["n_points"] == int(np.isfinite(r2).sum())
     assert np.abs(dirty.evaluate(th, zz)[0] - clean.evaluate(th, zz)[0]).max() < 0.003
     assert math.isnan(float(clean.evaluate(np.array([np.nan]), np.array([1.0]))[0][0]))
+
+
+@pytest.mark.parametrize("n", [1, 257, 1003])
+def test_fused_difference_is_the_base_formula(n):
+    """``RobustSurface.difference`` (fused, in blocks of 256 points) against the interface's
+    formula from ``evaluate``: the kinked profile plus a random correction, NaN inputs."""
+    from tasks.surfaces.base import ReferenceSurface
+    from tasks.surfaces.spline_basis import SplineGrid
+
+    rng = np.random.default_rng(n)
+    grid = SplineGrid(10, 8, 0.0, 10.0)
+    surface = RobustSurface(KINKED_OFF, grid, rng.normal(0.0, 0.05, (grid.m_theta, grid.m_z)))
+    theta = rng.uniform(-1.0, 7.5, n)
+    z = rng.uniform(-1.0, 11.0, n)
+    r = surface.evaluate(theta, z)[0] + rng.normal(0.0, 0.05, n)
+    theta[::97] = np.nan
+    z[5::101] = np.nan
+    r[7::89] = np.nan
+    got = surface.difference(theta, z, r)
+    want = ReferenceSurface.difference(surface, theta, z, r)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert surface.difference(np.linspace(0, 1, 3)[:, None], np.array([1.0, 9.0]), 6.0).shape \
+        == (3, 2)
+
+
+def test_evaluate_is_the_profile_plus_the_spline():
+    """The surface's kernel (cells in power form) against the profile table plus
+    ``evaluate_spline`` (basis functions): values and derivatives, past both ends too."""
+    from tasks.surfaces.spline_basis import SplineGrid
+
+    rng = np.random.default_rng(21)
+    grid = SplineGrid(10, 8, 0.0, 10.0)
+    ctrl = rng.normal(0.0, 0.05, (grid.m_theta, grid.m_z))
+    surface = RobustSurface(KINKED_OFF, grid, ctrl)
+    t = rng.uniform(-1.0, 7.5, 401)
+    z = rng.uniform(-1.0, 11.0, 401)
+    c, c_t, c_z = evaluate_spline(grid, ctrl, t, z)
+    r0, d0 = surface.profile(z)
+    for got, want in zip(surface.evaluate(t, z), (r0 + c, c_t, d0 + c_z), strict=True):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-11)

@@ -1,0 +1,83 @@
+"""The fit stage: every method fitted to the one deterministic sample of section points."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import pytest
+
+from pipeline.config import load_job
+from pipeline.job import run_job
+from pipeline.runner import Runner
+from pipeline.simulate import write_simulation
+from pipeline.stages import fit as fit_stage
+from storage.store import FurnaceStore
+from tasks.frame import AxisFrame
+from tasks.profile import segments_from_dicts
+from tasks.surfaces import surface_class
+
+METHODS = ("nominal", "strips", "bspline", "robust")
+
+
+@pytest.fixture(scope="module")
+def paper_job(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    return write_simulation(out, preset="paper-small", seed=5, points=60_000)
+
+
+def fit_only(paper_job, tmp_path, scheduler: str) -> FurnaceStore:
+    cfg = load_job(str(paper_job.job), env={})
+    cfg = dataclasses.replace(cfg, store=str(tmp_path / f"{scheduler}.zarr"), methods=METHODS)
+    with Runner(scheduler) as runner:
+        run_job(cfg, runner, until="fit")
+    return FurnaceStore.open(cfg.store)
+
+
+def surface_params(paper_job):
+    return load_job(str(paper_job.job), env={}).surfaces
+
+
+def references(store: FurnaceStore) -> dict[str, str]:
+    return {m: json.dumps(store.read_reference(m), sort_keys=True) for m in METHODS}
+
+
+def alone_on_the_sample(store: FurnaceStore, stride: int, params) -> dict[str, str]:
+    """Each method fitted by itself, in this thread, to every ``stride``-th section point."""
+    lay = store.section_layout()
+    xyz, _plane, _scan = store.read_sections(0, lay.n_points)
+    theta, z, r = AxisFrame.from_dict(store.attrs["axis"]).to_cylindrical(xyz[::stride])
+    segs = segments_from_dicts(store.attrs["segments"])
+    return {m: json.dumps(surface_class(m).fit(theta, z, r, segs,
+                                               **fit_stage.method_params(m, params)).to_params(),
+                          sort_keys=True)
+            for m in METHODS}
+
+
+def test_threaded_fits_are_the_methods_fitted_alone(paper_job, tmp_path):
+    """Two fits at a time on the client give exactly what each method gives alone, on any
+    scheduler (so the map does not depend on the worker count)."""
+    sync = fit_only(paper_job, tmp_path, "sync")
+    threads = fit_only(paper_job, tmp_path, "threads")
+    got = references(sync)
+    assert got == references(threads)
+    assert sync.stages()["fit"]["fit_sample_points"] == sync.section_layout().n_points
+    assert got == alone_on_the_sample(sync, 1, surface_params(paper_job))
+
+
+def test_large_jobs_fit_a_strided_sample(paper_job, tmp_path, monkeypatch):
+    """Past ``SAMPLE_POINTS`` the fits see every k-th section point by global index (the
+    groups' strides line up across their borders), the same sample on any scheduler."""
+    n = fit_only(paper_job, tmp_path / "full", "sync").section_layout().n_points
+    cap = n // 3 + 17
+    monkeypatch.setattr(fit_stage, "SAMPLE_POINTS", cap)
+    stride = math.ceil(n / cap)
+    assert stride > 1
+    store = fit_only(paper_job, tmp_path, "sync")
+    assert store.stages()["fit"]["fit_sample_points"] == len(range(0, n, stride))
+    assert references(store) == alone_on_the_sample(store, stride, surface_params(paper_job))
+    assert references(store) == references(fit_only(paper_job, tmp_path, "threads"))
+    # and it is not the full sample's fit
+    assert references(store)["robust"] != alone_on_the_sample(store, 1, surface_params(paper_job))[
+        "robust"]

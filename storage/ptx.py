@@ -25,6 +25,7 @@ fsspec, so URLs (``s3://...``) work where fsspec has the backend.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import re
 import uuid
@@ -443,6 +444,33 @@ def read_chunk(header: ScanHeader, chunk: int) -> ScanChunk:
     header.chunk_columns_range(chunk)  # validates chunk
     with fsspec.open(header.path, "rb") as f:
         return _read_chunks(f, header, chunk, chunk + 1)
+
+
+def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
+                 stop_byte: int) -> ScanChunk:
+    """Read and parse columns ``[c0, c1)`` of a scan, given their byte range.
+
+    For a read that does not follow the header's chunks (a chunk with halo columns of its
+    neighbours, say): ``start_byte`` and ``stop_byte`` are the offsets of columns ``c0`` and
+    ``c1`` from an index of one column per chunk (``index_ptx(path, 1)``).
+
+    Raises
+    ------
+    PTXFormatError
+        As :func:`read_chunk`.
+    ValueError
+        An empty or out-of-range column range.
+    """
+    if not 0 <= c0 < c1 <= header.columns:
+        raise ValueError(f"columns [{c0}, {c1}) are not inside the {header.columns} columns of "
+                         f"{header.path}")
+    # the same scan seen as one chunk of exactly these columns
+    window = dataclasses.replace(header, columns=c1 - c0, chunk_columns=c1 - c0,
+                                 data_line=header.data_line + c0 * header.rows,
+                                 chunk_offsets=(int(start_byte), int(stop_byte)))
+    with fsspec.open(header.path, "rb") as f:
+        out = _read_chunks(f, window, 0, 1)
+    return ScanChunk(out.xyz, out.intensity, out.rgb, (c0, c1))
 
 
 def read_scan(header: ScanHeader) -> ScanChunk:

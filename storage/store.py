@@ -12,7 +12,8 @@ Layout::
     sections/offsets       (planes + 1,) int64
     references/<method>    attrs: the fitted parameters
     maps/<method>/<level>  OME-Zarr 0.5 multiscales (``storage.maps``)
-    _staging/...           scratch arrays of shuffles between stages, removed when a stage ends
+    _staging/<key>/        scratch of the shuffles between stages (raw arrays + meta.json, not
+                           Zarr), removed when the stage that reads them ends
 
 Every array is written in whole chunks, each by exactly one task. The root ``stages``
 attribute is written by the driver only, after every task of a stage has finished, so a store
@@ -40,6 +41,8 @@ FORMAT_VERSION = 1
 
 #: fast codecs for bulk float data (PERFORMANCE.md: the v3 default zstd is 3-6x slower)
 BULK_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle),)
+#: largest Zarr chunk of the sections arrays, points (a task writes several)
+SECTION_READ_POINTS = 262144
 
 
 def _fs_and_path(url: str) -> tuple[fsspec.AbstractFileSystem, str]:
@@ -58,6 +61,50 @@ def remove_store(url: str) -> None:
     fs, path = _fs_and_path(url)
     if fs.exists(path):
         fs.rm(path, recursive=True)
+
+
+def _inner_chunk(unit: int, most: int) -> int:
+    """The largest divisor of ``unit`` that is at most ``most`` (and not under most / 16; else
+    ``unit`` itself)."""
+    if unit <= most:
+        return unit
+    for k in range(-(-unit // most), 16 * (-(-unit // most)) + 1):
+        if unit % k == 0:
+            return unit // k
+    return unit
+
+
+def _is_local(fs: fsspec.AbstractFileSystem) -> bool:
+    from fsspec.implementations.local import LocalFileSystem
+
+    return isinstance(fs, LocalFileSystem)
+
+
+def _write_raw(fs: fsspec.AbstractFileSystem, path: str, a: np.ndarray) -> None:
+    """An array's bytes (C order) as one file (one put on an object store)."""
+    data = memoryview(a.reshape(-1)).cast("B") if a.size else b""
+    if _is_local(fs):
+        with open(path, "wb") as f:
+            f.write(data)
+    else:
+        fs.pipe_file(path, bytes(data))
+
+
+def _read_raw(fs: fsspec.AbstractFileSystem, path: str, dtype: np.dtype, first: int,
+              count: int) -> np.ndarray:
+    """``count`` items of ``dtype`` from item ``first`` of a raw file (a range read)."""
+    if count <= 0:
+        return np.empty(0, dtype=dtype)
+    if _is_local(fs):
+        out = np.fromfile(path, dtype=dtype, count=count, offset=first * dtype.itemsize)
+    else:
+        data = fs.cat_file(path, start=first * dtype.itemsize,
+                           end=(first + count) * dtype.itemsize)
+        out = np.frombuffer(data, dtype=dtype).copy()
+    if out.size != count:
+        raise StoreError(f"{path}: staged file holds {out.size} of the {count} items asked for "
+                         "(torn or changed)")
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,21 +198,24 @@ class FurnaceStore:
         has_rgb: bool,
         attrs: Mapping[str, Any],
     ) -> None:
-        """Create ``points/<k>`` with its arrays (no data written yet)."""
-        g = self.root.require_group(f"points/{k}", overwrite=True)
-        g.attrs.update(dict(attrs))
+        """Create ``points/<k>`` with its arrays (no data written yet; an old one is replaced)."""
+        # the attributes go with the group's creation: one metadata write, not two
+        g = self.root.create_group(f"points/{k}", overwrite=True, attributes=dict(attrs))
         g.create_array(
             "xyz", shape=(columns, rows, 3), chunks=(chunk_columns, rows, 3), dtype="f8",
             fill_value=np.nan, compressors=BULK_CODECS, dimension_names=("column", "row", "xyz"),
+            overwrite=True,
         )
         g.create_array(
             "intensity", shape=(columns, rows), chunks=(chunk_columns, rows), dtype="f4",
             fill_value=np.nan, compressors=BULK_CODECS, dimension_names=("column", "row"),
+            overwrite=True,
         )
         if has_rgb:
             g.create_array(
                 "rgb", shape=(columns, rows, 3), chunks=(chunk_columns, rows, 3), dtype="u1",
                 fill_value=0, compressors=BULK_CODECS, dimension_names=("column", "row", "rgb"),
+                overwrite=True,
             )
 
     def scan_count(self) -> int:
@@ -207,19 +257,23 @@ class FurnaceStore:
     # ------------------------------------------------------------------ sections
     def create_sections(self, n_points: int, offsets: np.ndarray, *, interval_m: float, k0: int,
                         chunk_points: int) -> None:
-        g = self.root.require_group("sections", overwrite=True)
         chunk = max(1, min(chunk_points, max(n_points, 1)))
-        g.create_array("xyz", shape=(n_points, 3), chunks=(chunk, 3), dtype="f8",
+        g = self.root.create_group("sections", overwrite=True, attributes={
+            "interval_m": float(interval_m), "k0": int(k0), "chunk_points": int(chunk)})
+        # a task writes one chunk_points unit; readers (the fit's plane groups, ~0.5 M points)
+        # read ranges that straddle units, so a unit is several Zarr chunks of at most
+        # SECTION_READ_POINTS and a range read decodes little more than it needs (shards of
+        # small chunks measured no faster to read and slower to write)
+        inner = _inner_chunk(chunk, SECTION_READ_POINTS)
+        g.create_array("xyz", shape=(n_points, 3), chunks=(inner, 3), dtype="f8",
                        compressors=BULK_CODECS, dimension_names=("point", "xyz"))
-        g.create_array("plane", shape=(n_points,), chunks=(chunk,), dtype="i4",
+        g.create_array("plane", shape=(n_points,), chunks=(inner,), dtype="i4",
                        compressors=BULK_CODECS, dimension_names=("point",))
-        g.create_array("scan", shape=(n_points,), chunks=(chunk,), dtype="i2",
+        g.create_array("scan", shape=(n_points,), chunks=(inner,), dtype="i2",
                        compressors=BULK_CODECS, dimension_names=("point",))
         off = g.create_array("offsets", shape=offsets.shape, chunks=offsets.shape, dtype="i8",
                              dimension_names=("plane_edge",))
         off[:] = offsets
-        g.attrs.update({"interval_m": float(interval_m), "k0": int(k0),
-                        "chunk_points": int(chunk)})
 
     def section_layout(self) -> SectionLayout:
         try:
@@ -230,7 +284,12 @@ class FurnaceStore:
                              np.asarray(g["offsets"][:]))
 
     def section_chunk_points(self) -> int:
+        """Points a task writes (whole Zarr chunks of the sections arrays)."""
         return int(self.root["sections"].attrs["chunk_points"])
+
+    def section_array_chunk(self) -> int:
+        """Points per Zarr chunk of the sections arrays (divides ``section_chunk_points``)."""
+        return int(self.root["sections/xyz"].chunks[0])
 
     def write_sections(self, start: int, xyz: np.ndarray, plane: np.ndarray,
                        scan: np.ndarray) -> None:
@@ -249,30 +308,81 @@ class FurnaceStore:
                 np.asarray(g["scan"][start:stop]))
 
     # ------------------------------------------------------------------ staging (shuffles)
+    # A staged piece is scratch that one task writes and a few tasks of the next round read by
+    # row ranges, then the driver deletes. It is stored as plain files, not Zarr: one raw
+    # C-order file per array plus ``meta.json`` (dtypes, shapes, bucket counts, attributes),
+    # written last and atomically, so a piece is complete exactly when its meta exists. Zarr's
+    # chunking, codec pipeline and event loop cost 3-5x the bytes' own read and write here.
+
+    def _staged_dir(self, key: str) -> tuple[fsspec.AbstractFileSystem, str]:
+        fs, path = _fs_and_path(self.url)
+        return fs, posixpath.join(path, "_staging", key)
+
     def write_staged(self, key: str, arrays: Mapping[str, np.ndarray], counts: np.ndarray,
-                     *, chunk_rows: int = 65536) -> None:
-        """One task's share of a shuffle: ``arrays`` sorted by bucket, ``counts`` per bucket."""
-        g = self.root.require_group(f"_staging/{key}", overwrite=True)
+                     *, attrs: Mapping[str, Any] | None = None) -> None:
+        """One task's share of a shuffle: ``arrays`` sorted by bucket, ``counts`` per bucket.
+
+        ``attrs`` (JSON-compatible) are kept with the piece (``staged_meta``). Rewriting a key
+        first removes its meta, so a piece torn by a kill is never read as complete.
+        """
+        import json
+
+        fs, folder = self._staged_dir(key)
+        counts = np.asarray(counts, dtype=np.int64)
         n = int(counts.sum())
+        meta_path = posixpath.join(folder, "meta.json")
+        if fs.exists(meta_path):
+            fs.rm(meta_path)
+        fs.makedirs(folder, exist_ok=True)
+        specs = {}
         for name, a in arrays.items():
             if a.shape[0] != n:
                 raise ValueError(f"staged array {name} has {a.shape[0]} rows, counts say {n}")
-            chunks = (max(1, min(chunk_rows, max(n, 1))),) + a.shape[1:]
-            # scratch read once and deleted: not worth compressing
-            arr = g.create_array(name, shape=a.shape, chunks=chunks, dtype=a.dtype,
-                                 compressors=None)
-            if n:
-                arr[:] = a
-        c = g.create_array("counts", shape=counts.shape, chunks=counts.shape, dtype="i8")
-        c[:] = counts
+            a = np.ascontiguousarray(a)
+            specs[name] = {"dtype": a.dtype.str, "shape": list(a.shape)}
+            _write_raw(fs, posixpath.join(folder, f"{name}.bin"), a)
+        meta = {"counts": counts.tolist(), "arrays": specs, "attrs": dict(attrs or {})}
+        tmp = posixpath.join(folder, "meta.partial")
+        with fs.open(tmp, "wb") as f:
+            f.write(json.dumps(meta).encode())
+        fs.mv(tmp, meta_path)
+
+    def staged_meta(self, key: str) -> dict[str, Any] | None:
+        """The meta of a complete staged piece (``counts``, ``arrays``, ``attrs``), else None."""
+        import json
+
+        fs, folder = self._staged_dir(key)
+        try:
+            with fs.open(posixpath.join(folder, "meta.json"), "rb") as f:
+                return dict(json.loads(f.read()))
+        except FileNotFoundError:
+            return None
 
     def staged_counts(self, key: str) -> np.ndarray:
-        return np.asarray(self.root[f"_staging/{key}/counts"][:])
+        meta = self.staged_meta(key)
+        if meta is None:
+            raise StoreError(f"{self.url}: no staged piece {key!r}")
+        return np.asarray(meta["counts"], dtype=np.int64)
 
-    def read_staged(self, key: str, names: Sequence[str], start: int,
-                    stop: int) -> dict[str, np.ndarray]:
-        g = self.root[f"_staging/{key}"]
-        return {name: np.asarray(g[name][start:stop]) for name in names}
+    def read_staged(self, key: str, names: Sequence[str], start: int, stop: int, *,
+                    meta: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
+        """Rows [start, stop) of staged arrays (``meta`` from ``staged_meta`` saves a read)."""
+        if meta is None:
+            meta = self.staged_meta(key)
+            if meta is None:
+                raise StoreError(f"{self.url}: no staged piece {key!r}")
+        fs, folder = self._staged_dir(key)
+        out = {}
+        for name in names:
+            spec = meta["arrays"][name]
+            dtype = np.dtype(spec["dtype"])
+            shape = tuple(spec["shape"])
+            lo, hi = max(0, int(start)), min(int(stop), shape[0])
+            rows = max(0, hi - lo)
+            row_items = int(np.prod(shape[1:], dtype=np.int64))
+            out[name] = _read_raw(fs, posixpath.join(folder, f"{name}.bin"), dtype,
+                                  lo * row_items, rows * row_items).reshape((rows, *shape[1:]))
+        return out
 
     def remove_staging(self, prefix: str) -> None:
         fs, path = _fs_and_path(self.url)

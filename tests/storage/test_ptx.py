@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 from storage.errors import PTXFormatError
-from storage.ptx import PTXScan, ScanHeader, index_ptx, read_chunk, read_scan, write_ptx
+from storage.ptx import (
+    PTXScan,
+    ScanHeader,
+    index_ptx,
+    read_chunk,
+    read_columns,
+    read_scan,
+    write_ptx,
+)
 
 FIXTURES = Path("/work/shared/fixtures/ptx-pdal")
 
@@ -414,3 +422,31 @@ def test_file_changed_after_indexing(tmp_path: Path) -> None:
     with pytest.raises(PTXFormatError, match="more text after them: the file changed") as e:
         read_chunk(h, 1)
     assert e.value.line == 17
+
+
+def test_read_columns_is_any_column_range_of_the_scan(tmp_path: Path) -> None:
+    rng = np.random.default_rng(8)
+    scans = [_random_scan(rng, 9, 5, False), _random_scan(rng, 7, 3, True)]
+    path = str(tmp_path / "two.ptx")
+    write_ptx(path, scans)
+    for h in index_ptx(path, 1):
+        whole = read_scan(h)
+        off = h.chunk_offsets
+        for c0, c1 in [(0, h.columns), (0, 1), (2, 5), (h.columns - 1, h.columns)]:
+            part = read_columns(h, c0, c1, off[c0], off[c1])
+            assert part.columns == (c0, c1)
+            np.testing.assert_array_equal(part.xyz, whole.xyz[c0:c1])
+            np.testing.assert_array_equal(part.intensity, whole.intensity[c0:c1])
+            if whole.rgb is not None:
+                np.testing.assert_array_equal(part.rgb, whole.rgb[c0:c1])
+        with pytest.raises(ValueError, match="columns"):
+            read_columns(h, 3, 3, off[3], off[3])
+
+
+def test_read_columns_error_names_the_absolute_line(tmp_path: Path) -> None:
+    path = _write(tmp_path, GOOD.replace("2.5 1.25 1.0 0.5", "2.5 1.25 abc 0.5"))
+    (h,) = index_ptx(path, 1)
+    with pytest.raises(PTXFormatError) as e:
+        read_columns(h, 1, 3, h.chunk_offsets[1], h.chunk_offsets[3])
+    assert e.value.line == 16
+    assert e.value.message == "'abc' is not a number"

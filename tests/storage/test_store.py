@@ -1,0 +1,117 @@
+"""Tests of the furnace store's scratch staging and its section arrays, on a local folder and on
+an fsspec object store (``memory://``)."""
+
+from __future__ import annotations
+
+import uuid
+
+import fsspec
+import numpy as np
+import pytest
+
+from storage.errors import StoreError
+from storage.store import FurnaceStore, _inner_chunk
+
+
+@pytest.fixture(params=["local", "memory"])
+def store(request, tmp_path):
+    if request.param == "local":
+        url = str(tmp_path / "s.zarr")
+    else:
+        url = f"memory://store-test-{uuid.uuid4().hex}/s.zarr"
+    s = FurnaceStore.create(url, attrs={"job": {}})
+    yield s
+    if request.param == "memory":
+        fsspec.filesystem("memory").rm(url.removeprefix("memory://").split("/")[0],
+                                       recursive=True)
+
+
+def test_staged_arrays_read_back_by_row_ranges(store):
+    rng = np.random.default_rng(1)
+    counts = np.array([3, 0, 5, 2], dtype=np.int64)
+    xyz = rng.normal(size=(10, 3))
+    pix = rng.integers(0, 1000, 10).astype(np.int32)
+    store.write_staged("raster-x/s0-t1", {"xyz": xyz, "pixel": pix}, counts,
+                       attrs={"k_min": -4})
+    meta = store.staged_meta("raster-x/s0-t1")
+    assert meta["counts"] == [3, 0, 5, 2]
+    assert meta["attrs"] == {"k_min": -4}
+    np.testing.assert_array_equal(store.staged_counts("raster-x/s0-t1"), counts)
+    for lo, hi in [(0, 10), (3, 8), (8, 10), (4, 4), (9, 30)]:
+        got = store.read_staged("raster-x/s0-t1", ["xyz", "pixel"], lo, hi, meta=meta)
+        np.testing.assert_array_equal(got["xyz"], xyz[lo:hi])
+        np.testing.assert_array_equal(got["pixel"], pix[lo:hi])
+        assert got["xyz"].dtype == np.float64 and got["pixel"].dtype == np.int32
+    empty = store.read_staged("raster-x/s0-t1", ["xyz"], 5, 5)["xyz"]
+    assert empty.shape == (0, 3)
+
+
+def test_staged_piece_without_meta_is_not_there(store):
+    assert store.staged_meta("sections/s0-t0") is None
+    with pytest.raises(StoreError, match="no staged piece"):
+        store.read_staged("sections/s0-t0", ["xyz"], 0, 1)
+    with pytest.raises(ValueError, match="counts say"):
+        store.write_staged("sections/s0-t0", {"xyz": np.zeros((2, 3))}, np.array([3]))
+    # a rewrite that fails half-way leaves no meta: the torn piece is never read as complete
+    store.write_staged("sections/s0-t0", {"xyz": np.ones((2, 3))}, np.array([2]))
+    assert store.staged_meta("sections/s0-t0") is not None
+    with pytest.raises(ValueError, match="counts say"):
+        store.write_staged("sections/s0-t0", {"a": np.ones(1), "xyz": np.ones((3, 3))},
+                           np.array([1]))
+    assert store.staged_meta("sections/s0-t0") is None
+
+
+def test_empty_staged_piece_and_removal(store):
+    store.write_staged("sections/s1-t0", {"xyz": np.empty((0, 3))}, np.zeros(0, np.int64))
+    assert store.staged_meta("sections/s1-t0")["counts"] == []
+    assert store.read_staged("sections/s1-t0", ["xyz"], 0, 0)["xyz"].shape == (0, 3)
+    store.write_staged("raster-a/s0-t0", {"d": np.ones(2, np.float32)}, np.array([2]))
+    store.remove_staging("sections")
+    assert store.staged_meta("sections/s1-t0") is None
+    assert store.staged_meta("raster-a/s0-t0") is not None
+    store.remove_staging("raster-a")
+    fs, path = fsspec.core.url_to_fs(store.url)
+    assert not fs.exists(path + "/_staging")
+    # the store itself is untouched and still opens
+    assert FurnaceStore.open(store.url).attrs["job"] == {}
+
+
+@pytest.mark.parametrize(("unit", "most", "want"),
+                         [(1_000_000, 65536, 62_500), (65536, 65536, 65536), (100, 65536, 100),
+                          (999_983, 65536, 999_983), (2 ** 20, 65536, 65536)])
+def test_inner_chunk(unit, most, want):
+    got = _inner_chunk(unit, most)
+    assert got == want
+    assert unit % got == 0
+
+
+def test_sections_written_by_units_of_small_chunks_read_any_range(store):
+    rng = np.random.default_rng(4)
+    n, chunk = 600_001, 560_000           # units of 560 000 points, Zarr chunks of 140 000
+    offsets = np.array([0, 100_000, n], dtype=np.int64)
+    store.create_sections(n, offsets, interval_m=0.05, k0=3, chunk_points=chunk)
+    assert store.section_chunk_points() == chunk
+    assert store.section_array_chunk() == 140_000
+    xyz = rng.normal(size=(n, 3))
+    plane = (np.arange(n) >= 100_000).astype(np.int32)
+    scan = rng.integers(0, 12, n).astype(np.int16)
+    for start in range(0, n, chunk):
+        stop = min(start + chunk, n)
+        store.write_sections(start, xyz[start:stop], plane[start:stop], scan[start:stop])
+    lay = store.section_layout()
+    assert lay.n_points == n and lay.k0 == 3
+    for a, b in [(0, n), (559_999, 560_001), (70_000, 250_000), (n - 1, n)]:
+        gx, gp, gs = store.read_sections(a, b)
+        np.testing.assert_array_equal(gx, xyz[a:b])
+        np.testing.assert_array_equal(gp, plane[a:b])
+        np.testing.assert_array_equal(gs, scan[a:b])
+
+
+def test_a_short_staged_file_is_an_error_not_fewer_rows(tmp_path):
+    store = FurnaceStore.create(str(tmp_path / "s.zarr"), attrs={})
+    store.write_staged("a/b", {"x": np.arange(10.0)}, np.array([10]))
+    with open(tmp_path / "s.zarr" / "_staging" / "a" / "b" / "x.bin", "r+b") as f:
+        f.truncate(40)
+    with pytest.raises(StoreError, match="holds 5 of the 10"):
+        store.read_staged("a/b", ["x"], 0, 10)
+    np.testing.assert_array_equal(store.read_staged("a/b", ["x"], 1, 4)["x"], [1.0, 2.0, 3.0])

@@ -48,12 +48,21 @@ class StageProgress:
         if self._progress is not None:
             task = self._progress.add_task(label, total=total)
 
-        def advance() -> None:
-            if self._progress is not None and task is not None:
-                self._progress.advance(task)
+        progress = self._progress
+
+        class _Advance:
+            """One more task done; ``set_total`` when tasks are added to a running stage."""
+
+            def __call__(self) -> None:
+                if progress is not None and task is not None:
+                    progress.advance(task)
+
+            def set_total(self, n: int) -> None:
+                if progress is not None and task is not None:
+                    progress.update(task, total=n)
 
         try:
-            yield advance
+            yield _Advance()
         finally:
             self.times[label] = self.times.get(label, 0.0) + time.perf_counter() - start
 

@@ -107,6 +107,11 @@ class Runner:
         return None if self.client is None else self.client.dashboard_link
 
     @property
+    def distributed(self) -> bool:
+        """True on a Dask cluster (tasks run beside the driver), False on a local scheduler."""
+        return self.client is not None
+
+    @property
     def n_workers(self) -> int:
         if self.client is None:
             return 1 if self.scheduler == "sync" else (os.cpu_count() or 1)
@@ -119,11 +124,18 @@ class Runner:
         items = list(items)
         if not items:
             return []
-        self.tasks += len(items)
-        with self._stage(label, len(items)) as advance:
-            if self.client is None:
-                return self._map_local(fn, items, args, kwargs, advance)
-            return self._map_distributed(label, fn, items, args, kwargs, advance)
+        return self.submit(label, fn, items, *args, **kwargs).result()
+
+    def submit(self, label: str, fn: Callable[..., Any], items: Sequence[Any],
+               *args: Any, **kwargs: Any) -> Pending:
+        """Start ``fn(item, *args, **kwargs)`` for every item and return at once.
+
+        On a cluster the driver can go on (plan the next tasks, write metadata) while the
+        tasks run; :meth:`Pending.extend` adds items as they become known, and
+        :meth:`Pending.completed` / :meth:`Pending.result` wait. On the local schedulers the
+        tasks run here and now, before ``submit`` returns.
+        """
+        return Pending(self, label, fn, list(items), args, kwargs)
 
     def map_reduce(self, label: str, fn: Callable[..., Any], items: Sequence[Any],
                    combine: Callable[[Any, Any], Any], *args: Any) -> Any:
@@ -197,32 +209,132 @@ class Runner:
             with self.progress.stage(label, total) as advance:
                 yield advance
 
-    def _map_local(self, fn, items, args, kwargs, advance) -> list[Any]:
-        from dask.callbacks import Callback
 
-        tasks = [dask.delayed(fn, pure=False)(item, *args, **kwargs) for item in items]
+class Pending:
+    """Tasks of one label started by :meth:`Runner.submit`; results in item order.
 
-        class _Tick(Callback):
-            def _posttask(self, key, result, dsk, state, worker_id):  # noqa: ANN001
-                advance()
+    A task that raises stops the whole group: the others are cancelled and the task's own
+    exception is raised by :meth:`completed` / :meth:`result` (or :meth:`wait`).
+    """
 
-        with _Tick():
-            results = dask.compute(*tasks, scheduler=self.scheduler)
-        return list(results)
+    def __init__(self, runner: Runner, label: str, fn: Callable[..., Any], items: list[Any],
+                 args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+        self.runner = runner
+        self.label = label
+        self.fn = fn
+        self.args = args
+        self.kwargs = kwargs
+        self._token = uuid.uuid4().hex[:8]
+        self._futures: list[Any] = []
+        self._results: list[Any] = []
+        self._seen: set[int] = set()
+        self._got: dict[int, Any] = {}
+        self._error: Exception | None = None
+        self._stage = runner._stage(label, len(items))
+        self._advance = self._stage.__enter__()
+        self._open = True
+        try:
+            self.extend(items)
+        except BaseException:
+            self.cancel()
+            raise
 
-    def _map_distributed(self, label, fn, items, args, kwargs, advance) -> list[Any]:
+    def __len__(self) -> int:
+        return len(self._futures) if self.runner.client is not None else len(self._results)
+
+    def extend(self, items: Sequence[Any]) -> None:
+        """Add items (their tasks start now); their results follow the earlier ones."""
+        items = list(items)
+        if not items:
+            return
+        r = self.runner
+        r.tasks += len(items)
+        set_total = getattr(self._advance, "set_total", None)
+        if set_total is not None:
+            set_total(len(self) + len(items))
+        if r.client is None:
+            if self._error is None:  # after a failure the group runs nothing more
+                try:
+                    self._results += _compute_local(r.scheduler, self.fn, items, self.args,
+                                                    self.kwargs, self._advance)
+                except Exception as exc:  # raised by completed() / result(), as on a cluster
+                    self._error = exc
+            return
+        first = len(self._futures)
+        n = len(items)
+        self._futures += r.client.map(
+            self.fn, items, *[[a] * n for a in self.args], pure=False, retries=0,
+            key=[f"{self.label}-{self._token}-{first + i}" for i in range(n)], **self.kwargs)
+
+    def completed(self) -> Iterator[tuple[int, Any]]:
+        """(item index, result) of every task not yet yielded, as they finish."""
+        if self.runner.client is None:
+            if self._error is not None:
+                self._close()
+                raise self._error
+            for i, res in enumerate(self._results):
+                if i not in self._seen:
+                    self._seen.add(i)
+                    yield i, res
+            return
         from distributed import as_completed
 
-        client = self.client
-        token = uuid.uuid4().hex[:8]
-        futures = client.map(fn, items, *[[a] * len(items) for a in args], pure=False,
-                             key=[f"{label}-{token}-{i}" for i in range(len(items))],
-                             retries=0, **kwargs)
+        index = {f.key: i for i, f in enumerate(self._futures)}
+        todo = [f for i, f in enumerate(self._futures) if i not in self._seen]
         try:
-            for fut in as_completed(futures):
+            for fut in as_completed(todo):
                 if fut.status == "error":
                     fut.result()  # raises the task's own exception
-                advance()
-            return client.gather(futures)
-        finally:
-            client.cancel([f for f in futures if not f.done()])
+                i = index[fut.key]
+                res = fut.result()
+                self._seen.add(i)
+                self._got[i] = res
+                self._advance()
+                yield i, res
+        except GeneratorExit:
+            raise  # the caller stopped early: the tasks go on
+        except BaseException:
+            self.cancel()
+            raise
+
+    def result(self) -> list[Any]:
+        """Every result, in item order (waits for the tasks)."""
+        self.wait()
+        if self.runner.client is None:
+            return list(self._results)
+        return [self._got[i] for i in range(len(self._futures))]
+
+    def wait(self) -> None:
+        """Wait for every task (raises the first failed task's exception)."""
+        for _ in self.completed():
+            pass
+        self._close()
+
+    def cancel(self) -> None:
+        """Cancel what has not run yet (a failed stage leaves no task behind)."""
+        if self.runner.client is not None:
+            left = [f for f in self._futures if not f.done()]
+            if left:
+                self.runner.client.cancel(left)
+        self._close()
+
+    def _close(self) -> None:
+        if self._open:
+            self._open = False
+            self._stage.__exit__(None, None, None)
+
+
+def _compute_local(scheduler: str | None, fn: Callable[..., Any], items: list[Any],
+                   args: tuple[Any, ...], kwargs: dict[str, Any],
+                   advance: Callable[[], None]) -> list[Any]:
+    from dask.callbacks import Callback
+
+    tasks = [dask.delayed(fn, pure=False)(item, *args, **kwargs) for item in items]
+
+    class _Tick(Callback):
+        def _posttask(self, key, result, dsk, state, worker_id):  # noqa: ANN001
+            advance()
+
+    with _Tick():
+        results = dask.compute(*tasks, scheduler=scheduler)
+    return list(results)

@@ -1,0 +1,60 @@
+"""Tests of the Runner's task groups (``submit`` / ``Pending``) on the local schedulers and on a
+local cluster: results in item order whatever finishes first, items added while others run, a
+task's own exception stopping the group."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from pipeline.runner import Runner
+from storage.errors import FurnaceError
+
+
+def slow_square(x: int, delay_s: float) -> int:
+    time.sleep(delay_s * (x % 3))
+    return x * x
+
+
+def fail_on(x: int, bad: int) -> int:
+    if x == bad:
+        raise FurnaceError(f"item {x} is bad")
+    time.sleep(0.05)
+    return x
+
+
+@pytest.fixture(scope="module", params=["sync", "threads", "cluster"])
+def runner(request):
+    r = Runner(None, workers=2) if request.param == "cluster" else Runner(request.param)
+    with r:
+        yield r
+
+
+def test_results_in_item_order_with_items_added_later(runner):
+    before = runner.tasks
+    p = runner.submit("sq", slow_square, [5, 4, 3], 0.02)
+    seen = {}
+    for i, res in p.completed():
+        seen[i] = res
+        if len(p) == 3:
+            p.extend([2, 1])
+    seen.update(p.completed())   # the items added since
+    assert seen == {0: 25, 1: 16, 2: 9, 3: 4, 4: 1}
+    assert p.result() == [25, 16, 9, 4, 1]
+    assert runner.tasks - before == 5
+    assert runner.distributed == (runner.client is not None)
+
+
+def test_an_empty_group_and_map(runner):
+    p = runner.submit("none", slow_square, [], 0.0)
+    assert p.result() == []
+    assert runner.map("sq", slow_square, [3, 2], 0.0) == [9, 4]
+
+
+def test_a_task_error_is_raised_as_it_was_raised(runner):
+    p = runner.submit("fail", fail_on, list(range(6)), 2)
+    with pytest.raises(FurnaceError, match="item 2 is bad"):
+        p.result()
+    # the runner is still usable after a failed group
+    assert runner.map("sq", slow_square, [7], 0.0) == [49]

@@ -5,6 +5,10 @@
 Reports points per second per core (median of the repeats), the ratio to
 ``pandas.read_csv(engine="c")`` parsing the same PTX files in the same run, and the peak RSS of
 every Dask worker. Results go to ``benchmarks/results/ingest.json``.
+
+The ingest tasks slice their chunks while the points are in memory, so the ingest stage's time
+includes the wireframe slicing and the sections stage's is the CSR layout and writes alone;
+compare their sum with results from before that change.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # the repository
 
 from common import WORK, median, simulated, worker_peak_rss_mb, write_results  # noqa: E402
 

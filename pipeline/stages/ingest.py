@@ -5,6 +5,15 @@ column of every scan (``storage.ptx.index_ptx`` with one column per entry). The 
 groups columns into chunks of about ``ingest.chunk_points`` points, so that an ingest task parses
 one chunk of one scan and writes exactly one Zarr chunk of each array: peak memory per task
 depends on the chunk size, never on the file size.
+
+On a cluster the two overlap: scans are numbered in job order, so as soon as a file and every
+file before it are indexed, the driver creates that file's point arrays and starts its ingest
+tasks while the other files are still being indexed.
+
+With ``slicing`` (every job that goes on to the sections stage), an ingest task also parses the
+halo columns its tile needs (``tasks.slicing.tile_block_range``: one column before, two after),
+slices its columns' wireframe while the points are in memory and stages the tile for the
+sections stage (``pipeline.stages.sections.stage_tile``), which then never reads ``points/``.
 """
 
 from __future__ import annotations
@@ -18,9 +27,11 @@ import numpy as np
 from pipeline.config import JobConfig
 from pipeline.plancheck import check_disjoint
 from pipeline.runner import Runner
+from pipeline.stages.sections import TileJob, stage_tile
 from storage.errors import PTXFormatError
-from storage.ptx import ScanHeader, index_ptx, read_chunk
+from storage.ptx import ScanHeader, index_ptx, read_columns
 from storage.store import FurnaceStore
+from tasks.slicing import tile_block_range
 
 STAGE = "ingest"
 
@@ -37,6 +48,31 @@ class ScanPlan:
         return self.header.n_chunks
 
 
+@dataclass(frozen=True, slots=True)
+class Slicing:
+    """The sections stage's parameters, for ingest tasks that slice their chunk."""
+
+    interval_m: float
+    jump_factor: float
+
+
+@dataclass(frozen=True, slots=True)
+class ChunkJob:
+    """One ingest task: chunk ``chunk`` of scan ``plan.k``, read as columns [lo, hi) (the chunk
+    plus the slicing halo) from bytes [start_byte, stop_byte)."""
+
+    plan: ScanPlan
+    chunk: int
+    lo: int
+    hi: int
+    start_byte: int
+    stop_byte: int
+
+    @property
+    def key(self) -> str:
+        return task_key(self.plan.k, self.chunk)
+
+
 def _index_file(path: str) -> list[ScanHeader]:
     return index_ptx(path, 1)
 
@@ -51,14 +87,16 @@ def regroup(header: ScanHeader, chunk_points: int) -> ScanHeader:
     return dataclasses.replace(header, chunk_columns=per, chunk_offsets=grouped)
 
 
-def plan_scans(cfg: JobConfig, runner: Runner) -> list[ScanPlan]:
-    """Index every file (one task a file) and number the scans in job order."""
-    per_file = runner.map("index", _index_file, list(cfg.scans))
-    plans: list[ScanPlan] = []
-    for headers in per_file:
-        for h in headers:
-            plans.append(ScanPlan(len(plans), regroup(h, cfg.ingest.chunk_points)))
-    return plans
+def chunk_jobs(plan: ScanPlan, columns_header: ScanHeader, halo: bool) -> list[ChunkJob]:
+    """The scan's ingest tasks; ``columns_header`` is its one-column-per-entry index."""
+    h = plan.header
+    offsets = columns_header.chunk_offsets
+    jobs = []
+    for c in range(plan.n_chunks):
+        c0, c1 = h.chunk_columns_range(c)
+        lo, hi = tile_block_range(c0, c1, h.columns) if halo else (c0, c1)
+        jobs.append(ChunkJob(plan, c, lo, hi, int(offsets[lo]), int(offsets[hi])))
+    return jobs
 
 
 def create_point_arrays(store: FurnaceStore, plans: list[ScanPlan]) -> None:
@@ -88,44 +126,85 @@ def task_key(k: int, chunk: int) -> str:
     return f"s{k}-c{chunk}"
 
 
-def ingest_chunk(item: tuple[ScanPlan, int], store_url: str) -> IngestResult:
-    """Parse one chunk of one scan and write it to the store (one Dask task)."""
-    plan, chunk = item
+def ingest_chunk(job: ChunkJob, store_url: str, slicing: Slicing | None) -> IngestResult:
+    """Parse one chunk of one scan, write it to the store and, with ``slicing``, stage its
+    sections tile (one Dask task)."""
+    plan, chunk = job.plan, job.chunk
+    h = plan.header
+    c0, c1 = h.chunk_columns_range(chunk)
     try:
-        data = read_chunk(plan.header, chunk)
+        data = read_columns(h, job.lo, job.hi, job.start_byte, job.stop_byte)
     except PTXFormatError as exc:
-        c0, c1 = plan.header.chunk_columns_range(chunk)
         raise PTXFormatError(exc.path, exc.line, f"{exc.message} (stage ingest: scan {plan.k}, "
                              f"chunk {chunk}, columns {c0}-{c1 - 1})") from None
+    own = slice(c0 - job.lo, c1 - job.lo)
+    xyz = data.xyz[own]
     store = FurnaceStore.open(store_url, mode="r+")
-    store.write_points(plan.k, data.columns[0], data.xyz, data.intensity, data.rgb)
-    missing = int(np.isnan(data.xyz[..., 0]).sum())
-    result = IngestResult(plan.k, chunk, int(data.xyz.shape[0] * data.xyz.shape[1]) - missing,
-                          missing)
-    store.mark_task_done(STAGE, task_key(plan.k, chunk),
-                         {"points": result.points, "missing": result.missing})
+    store.write_points(plan.k, c0, xyz, data.intensity[own],
+                       None if data.rgb is None else data.rgb[own])
+    if slicing is not None:
+        stage_tile(store, TileJob(plan.k, chunk, c0, c1, h.columns), data.xyz, job.lo,
+                   slicing.interval_m, slicing.jump_factor)
+    missing = int(np.isnan(xyz[..., 0]).sum())
+    result = IngestResult(plan.k, chunk, int(xyz.shape[0] * xyz.shape[1]) - missing, missing)
+    store.mark_task_done(STAGE, job.key, {"points": result.points, "missing": result.missing})
     return result
 
 
-def run_ingest(plans: list[ScanPlan], store: FurnaceStore, runner: Runner) -> list[IngestResult]:
-    """Ingest every chunk; on a resumed run, only the chunks no earlier run finished."""
+def _check_plan(p: ScanPlan) -> None:
+    h = p.header
+    check_disjoint(f"ingest scan {p.k}",
+                   [((a, 0, 0), (b, h.rows, 3)) for a, b in
+                    (h.chunk_columns_range(c) for c in range(p.n_chunks))],
+                   (h.chunk_columns, h.rows, 3), (h.columns, h.rows, 3))
+
+
+def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
+               slicing: Slicing | None = None) -> tuple[list[ScanPlan], list[IngestResult]]:
+    """Index every file and ingest every chunk; on a resumed run, only the chunks no earlier
+    run finished. Returns the scans (in job order) and one result per chunk."""
     done = store.done_tasks(STAGE)
-    if "arrays" not in done:
-        create_point_arrays(store, plans)
-        store.mark_task_done(STAGE, "arrays", {"scans": len(plans)})
-        done = {}
-    items = [(p, c) for p in plans for c in range(p.n_chunks)]
-    for p in plans:
-        h = p.header
-        check_disjoint(f"ingest scan {p.k}",
-                       [((a, 0, 0), (b, h.rows, 3)) for a, b in
-                        (h.chunk_columns_range(c) for c in range(p.n_chunks))],
-                       (h.chunk_columns, h.rows, 3), (h.columns, h.rows, 3))
-    todo = [it for it in items if task_key(it[0].k, it[1]) not in done]
-    fresh = iter(runner.map("ingest", ingest_chunk, todo, store.url))
+    index = runner.submit("index", _index_file, list(cfg.scans))
+    ingest = runner.submit("ingest", ingest_chunk, [], store.url, slicing)
+    try:
+        per_file: dict[int, list[ScanHeader]] = {}
+        plans: list[ScanPlan] = []
+        chunk_order: list[ChunkJob] = []
+        todo: list[ChunkJob] = []
+        next_file = 0
+        for i, headers in index.completed():
+            per_file[i] = headers
+            # scans are numbered in job order: go on only while the files before are indexed
+            while next_file in per_file:
+                for h in per_file.pop(next_file):
+                    p = ScanPlan(len(plans), regroup(h, cfg.ingest.chunk_points))
+                    _check_plan(p)
+                    plans.append(p)
+                    jobs = chunk_jobs(p, h, slicing is not None)
+                    chunk_order += jobs
+                    marker = f"arrays-s{p.k}"
+                    if marker in done:
+                        todo += [j for j in jobs if j.key not in done]
+                    else:  # new (or torn) arrays: every chunk of the scan is written again
+                        create_point_arrays(store, [p])
+                        store.mark_task_done(STAGE, marker, {})
+                        for j in jobs:
+                            done.pop(j.key, None)
+                        todo += jobs
+                next_file += 1
+            if runner.distributed:  # start them now, beside the files still being indexed
+                ingest.extend(todo)
+                todo = []
+        ingest.extend(todo)
+        fresh = iter(ingest.result())
+    except BaseException:
+        index.cancel()
+        ingest.cancel()
+        raise
     results = []
-    for p, c in items:
-        info = done.get(task_key(p.k, c))
+    for j in chunk_order:
+        info = done.get(j.key)
         results.append(next(fresh) if info is None
-                       else IngestResult(p.k, c, int(info["points"]), int(info["missing"])))
-    return results
+                       else IngestResult(j.plan.k, j.chunk, int(info["points"]),
+                                         int(info["missing"])))
+    return plans, results

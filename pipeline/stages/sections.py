@@ -2,9 +2,10 @@
 
 Two rounds of tasks, a shuffle through the store:
 
-1. one task per tile of columns (a Zarr chunk of ``points/<k>``, read with a small halo) slices
-   its wireframe, sorts the section points by plane and writes them to ``_staging/sections``,
-   returning its per-plane counts;
+1. every tile of columns (a Zarr chunk of ``points/<k>`` with a small halo) is sliced, its
+   section points sorted by plane and staged in ``_staging/sections`` with their per-plane
+   counts: by the ingest task that parsed the chunk (it has the points in memory), or, for a
+   tile not staged so (a store ingested alone), by a task of this stage that reads the points;
 2. the driver lays out the CSR arrays (plane-major, then scan, then tile order, so the result
    never depends on scheduling) and one task per output chunk gathers its pieces from the
    staged tiles and writes that chunk.
@@ -57,22 +58,60 @@ def plan_tiles(store: FurnaceStore) -> list[TileJob]:
     return jobs
 
 
+def stage_tile(store: FurnaceStore, job: TileJob, block: np.ndarray, block_start: int,
+               interval_m: float, jump_factor: float) -> TileResult:
+    """Slice the tile's columns of ``block`` (grid columns from ``block_start``, covering
+    ``tile_block_range``) and stage its section points sorted by plane, with their per-plane
+    counts as the staged piece's meta (what a resumed or the next stage reads back)."""
+    sec = slice_grid(block, interval_m=interval_m, jump_factor=jump_factor,
+                     owned=(job.c0, job.c1), block_start=block_start, total_columns=job.columns)
+    ordered, counts, k_min = sort_by_plane(sec)
+    counts = np.asarray(counts, dtype=np.int64)
+    grid_points = int((job.c1 - job.c0) * block.shape[1])
+    store.write_staged(job.key, {"xyz": ordered.xyz}, counts,
+                       attrs={"k_min": int(k_min), "grid_points": grid_points})
+    return TileResult(job.key, int(k_min), counts, grid_points)
+
+
 def slice_tile(job: TileJob, store_url: str, interval_m: float,
                jump_factor: float) -> TileResult:
-    """Slice one tile of columns and stage its section points sorted by plane."""
+    """Slice one tile of columns read from ``points/`` and stage it (a tile the ingest stage
+    did not slice)."""
     store = FurnaceStore.open(store_url, mode="r+")
     lo, hi = tile_block_range(job.c0, job.c1, job.columns)
     block = store.read_xyz(job.k, lo, hi)
-    sec = slice_grid(block, interval_m=interval_m, jump_factor=jump_factor,
-                     owned=(job.c0, job.c1), block_start=lo, total_columns=job.columns)
-    ordered, counts, k_min = sort_by_plane(sec)
-    store.write_staged(job.key, {"xyz": ordered.xyz}, np.asarray(counts, dtype=np.int64))
-    result = TileResult(job.key, int(k_min), np.asarray(counts, dtype=np.int64),
-                        int((job.c1 - job.c0) * block.shape[1]))
-    store.mark_task_done(STAGE, f"slice-s{job.k}-t{job.tile}",
-                         {"k_min": result.k_min, "counts": result.counts.tolist(),
-                          "grid_points": result.grid_points})
+    result = stage_tile(store, job, block, lo, interval_m, jump_factor)
+    store.mark_task_done(STAGE, _slice_key(job), _tile_info(result))
     return result
+
+
+def _slice_key(job: TileJob) -> str:
+    return f"slice-s{job.k}-t{job.tile}"
+
+
+def _tile_info(r: TileResult) -> dict[str, object]:
+    return {"k_min": r.k_min, "counts": r.counts.tolist(), "grid_points": r.grid_points}
+
+
+def staged_tiles(store: FurnaceStore, jobs: list[TileJob],
+                 done: dict[str, object]) -> dict[str, TileResult]:
+    """The tiles already staged, by key: from this stage's ledger, else complete staged pieces
+    (the ingest stage's tasks slice while they parse). Adopted pieces go into the ledger."""
+    out: dict[str, TileResult] = {}
+    for j in jobs:
+        info = done.get(_slice_key(j))
+        if info is None:
+            meta = store.staged_meta(j.key)
+            if meta is None:
+                continue
+            info = {"k_min": int(meta["attrs"]["k_min"]), "counts": meta["counts"],
+                    "grid_points": int(meta["attrs"]["grid_points"])}
+            store.mark_task_done(STAGE, _slice_key(j), info)
+        assert isinstance(info, dict)
+        out[j.key] = TileResult(j.key, int(info["k_min"]),
+                                np.asarray(info["counts"], dtype=np.int64),
+                                int(info["grid_points"]))
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,17 +137,16 @@ def layout(results: list[TileResult], jobs: list[TileJob]) -> tuple[int, np.ndar
         table[r.k_min - k0: r.k_min - k0 + r.counts.size, t] = r.counts
     per_plane = table.sum(axis=1)
     offsets = np.concatenate([[0], np.cumsum(per_plane)]).astype(np.int64)
-    src_start = [np.concatenate([[0], np.cumsum(r.counts)]) for r, _ in live]
-    pieces: list[Piece] = []
-    for i in range(n_planes):
-        dst = int(offsets[i])
-        for t, (r, j) in enumerate(live):
-            n = int(table[i, t])
-            if n == 0:
-                continue
-            local = i + k0 - r.k_min
-            pieces.append(Piece(r.key, int(src_start[t][local]), n, dst, i, j.k))
-            dst += n
+    # plane-major, then tile order: a piece starts after the plane's earlier tiles' points
+    # (dst) and after the tile's earlier planes' points (src)
+    dst = offsets[:-1, None] + (np.cumsum(table, axis=1) - table)
+    src = np.cumsum(table, axis=0) - table
+    planes, tiles = np.nonzero(table)
+    keys = [r.key for r, _ in live]
+    scans = [j.k for _, j in live]
+    pieces = [Piece(keys[t], s, n, d, i, scans[t]) for i, t, s, n, d in zip(
+        planes.tolist(), tiles.tolist(), src[planes, tiles].tolist(),
+        table[planes, tiles].tolist(), dst[planes, tiles].tolist(), strict=True)]
     return k0, offsets, pieces
 
 
@@ -118,6 +156,9 @@ def split_pieces(pieces: list[Piece], chunk_points: int, n_points: int) -> list[
         (c, []) for c in range(0, max(n_points, 0), chunk_points)]
     for p in pieces:
         a, b = p.dst, p.dst + p.n
+        if a // chunk_points == (b - 1) // chunk_points:  # the common case: inside one chunk
+            out[a // chunk_points][1].append(p)
+            continue
         while a < b:
             c = a // chunk_points
             end = min(b, (c + 1) * chunk_points)
@@ -165,15 +206,12 @@ class SectionSummary:
 def run_sections(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> SectionSummary:
     jobs = plan_tiles(store)
     done = store.done_tasks(STAGE)
-    todo = [j for j in jobs if f"slice-s{j.k}-t{j.tile}" not in done]
-    fresh = iter(runner.map("slice", slice_tile, todo, store.url, cfg.sections.interval_m,
-                            cfg.sections.jump_factor))
-    results = []
-    for j in jobs:
-        info = done.get(f"slice-s{j.k}-t{j.tile}")
-        results.append(next(fresh) if info is None else TileResult(
-            j.key, int(info["k_min"]), np.asarray(info["counts"], dtype=np.int64),
-            int(info["grid_points"])))
+    have = staged_tiles(store, jobs, done)
+    todo = [j for j in jobs if j.key not in have]
+    for r in runner.map("slice", slice_tile, todo, store.url, cfg.sections.interval_m,
+                        cfg.sections.jump_factor):
+        have[r.key] = r
+    results = [have[j.key] for j in jobs]
     k0, offsets, pieces = layout(results, jobs)
     n_points = int(offsets[-1])
     if "arrays" not in done:
@@ -182,8 +220,8 @@ def run_sections(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> Section
         store.mark_task_done(STAGE, "arrays", {"n_points": n_points})
     chunk = store.section_chunk_points()
     plan = split_pieces(pieces, chunk, n_points)
-    check_disjoint("sections", [((a,), (min(a + chunk, n_points),)) for a, _ in plan], (chunk,),
-                   (max(n_points, 1),))
+    check_disjoint("sections", [((a,), (min(a + chunk, n_points),)) for a, _ in plan],
+                   (store.section_array_chunk(),), (max(n_points, 1),))
     outputs = [it for it in plan if f"out-{it[0]}" not in done]
     runner.map("sections", write_output_chunk, outputs, store.url, chunk)
     store.remove_staging("sections")

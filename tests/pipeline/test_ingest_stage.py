@@ -1,0 +1,71 @@
+"""The ingest stage's slicing: tiles sliced by the ingest tasks (with their halo columns parsed
+from the PTX) give the same sections as tiles sliced from ``points/`` by the sections stage."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline.config import load_job
+from pipeline.job import run_job
+from pipeline.runner import Runner
+from pipeline.simulate import write_simulation
+from storage.store import FurnaceStore
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ingest")
+    files = write_simulation(out, preset="paper-small", seed=5, points=30_000)
+    cfg = load_job(str(files.job), env={})
+    # chunks of 23 columns of a 173-column grid: every tile but the last has halo columns
+    return cfg.replace(ingest=cfg.ingest.__class__(chunk_points=23 * 173))
+
+
+def sections(url: str) -> tuple[np.ndarray, ...]:
+    store = FurnaceStore.open(url)
+    lay = store.section_layout()
+    return (*store.read_sections(0, lay.n_points), lay.offsets)
+
+
+def test_sliced_while_ingesting_equals_sliced_from_the_store(job, tmp_path):
+    fused = dataclasses.replace(job, store=str(tmp_path / "fused.zarr"))
+    apart = dataclasses.replace(job, store=str(tmp_path / "apart.zarr"))
+    with Runner("sync") as runner:
+        run_job(fused, runner, until="sections")
+        run_job(apart, runner, until="ingest")
+        store = FurnaceStore.open(apart.store)
+        columns, _rows, chunk = store.scan_shape(0)
+        assert columns > 3 * chunk   # several tiles, so the halo matters
+        assert store.staged_meta("sections/s0-t0") is None  # nothing staged without slicing
+        summary = run_job(apart, runner, until="sections")
+    assert summary.skipped == ["ingest"]
+    for a, b in zip(sections(fused.store), sections(apart.store), strict=True):
+        assert a.tobytes() == b.tobytes()
+    assert not (tmp_path / "fused.zarr" / "_staging").exists()
+
+
+def test_a_lost_staged_tile_is_sliced_again(job, tmp_path):
+    """A store whose ingest finished but lost one staged tile (say, a scratch clean-up): the
+    sections stage slices that tile from ``points/`` and the sections are the same."""
+    from pipeline.job import open_or_create
+    from pipeline.stages import ingest as ingest_stage
+
+    ref = dataclasses.replace(job, store=str(tmp_path / "ref.zarr"))
+    cfg = dataclasses.replace(job, store=str(tmp_path / "lost.zarr"))
+    with Runner("sync") as runner:
+        run_job(ref, runner, until="sections")
+        store, _ = open_or_create(cfg, force=False)
+        slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
+        _plans, results = ingest_stage.run_ingest(cfg, store, runner, slicing=slicing)
+        store.mark_complete("ingest", {"points": sum(r.points for r in results)})
+        store.clear_ledger("ingest")
+        assert store.staged_meta("sections/s0-t2") is not None
+        shutil.rmtree(tmp_path / "lost.zarr" / "_staging" / "sections" / "s0-t2")
+        summary = run_job(cfg, runner, until="sections")
+    assert summary.skipped == ["ingest"]
+    for a, b in zip(sections(ref.store), sections(cfg.store), strict=True):
+        assert a.tobytes() == b.tobytes()

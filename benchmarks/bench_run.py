@@ -7,7 +7,12 @@ the same PTX files, in the same run.
 Reports points per second per core of the whole run and per stage (medians), the ratio of our
 whole run to CloudCompare's load time (``QT_QPA_PLATFORM=offscreen CloudCompare -SILENT -O FILE``
 for every file; skipped with a note where CloudCompare is not installed), the map size and the
-peak RSS of every worker. Results go to ``benchmarks/results/run.json``.
+peak RSS of every worker. Results go to ``benchmarks/results/run-<methods>-<N>M.json``: the
+latest run's numbers at the top level, and under ``by_workers`` the latest run of each worker
+count (with its date), from which ``speedup_1_to_2`` is taken when both are there.
+
+Every repeat's time is kept (``run_s_each``): the first repeat also pays the workers' first
+imports and numba cache loads (about 1-3 s), which the median of two repeats halves.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # the repository
 
 from common import WORK, median, simulated, worker_peak_rss_mb, write_results  # noqa: E402
 
@@ -60,7 +66,9 @@ def main() -> None:
     cfg = dataclasses.replace(cfg, store=str(WORK / f"run-{points // 1_000_000}M.zarr"),
                               methods=tuple(args.methods.split(",")), raster=raster)
     files = [Path(s) for s in cfg.scans]
-    totals, stage_times, stats = [], [], {}
+    totals: list[float] = []
+    stage_times: list[dict[str, float]] = []
+    stats: dict = {}
     with Runner(None, workers=args.workers) as runner:
         for _ in range(args.repeats):
             t0 = time.perf_counter()
@@ -75,6 +83,7 @@ def main() -> None:
     row = {
         "points": grid, "files": len(files), "workers": args.workers, "methods": cfg.methods,
         "run_s_median": round(whole, 3),
+        "run_s_each": [round(t, 3) for t in totals],
         "run_points_per_s_per_core": round(grid / whole / args.workers),
         "stage_s_median": {k: round(median([t[k] for t in stage_times]), 3)
                            for k in stage_times[0]},
@@ -89,7 +98,28 @@ def main() -> None:
         "repeats": args.repeats,
     }
     print(row, file=sys.stderr)
-    write_results(f"run-{args.methods.replace(',', '+')}-{points // 1_000_000}M", row)
+    name = f"run-{args.methods.replace(',', '+')}-{points // 1_000_000}M"
+    by_workers = previous_by_workers(name)
+    by_workers[str(args.workers)] = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), **row}
+    result = {**row, "by_workers": dict(sorted(by_workers.items()))}
+    if "1" in by_workers and "2" in by_workers:
+        result["speedup_1_to_2"] = round(by_workers["1"]["run_s_median"]
+                                         / by_workers["2"]["run_s_median"], 3)
+    write_results(name, result)
+
+
+def previous_by_workers(name: str) -> dict:
+    """The ``by_workers`` entries of an earlier results file of the same benchmark."""
+    import json
+
+    from common import RESULTS
+
+    path = RESULTS / f"{name}.json"
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return dict(old.get("by_workers", {}))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,10 @@
-"""A whole job: every stage in order, skipping stages a previous run of the same job finished."""
+"""A whole job: every stage in order, skipping stages a previous run of the same job finished.
+
+Stages run one after another, with two overlaps where the data allow: the ingest tasks also
+slice their chunks for the sections stage (when the job goes on to it), and the raster stage's
+pyramid and quicklook tasks run beside the regions stage (which needs only level 0). A stage is
+marked complete only when all its tasks are done, in stage order.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +21,7 @@ from typing import Any
 import fsspec
 
 from pipeline.config import JobConfig
-from pipeline.runner import Runner
+from pipeline.runner import Pending, Runner
 from storage.errors import FurnaceError, StoreError
 from storage.store import FurnaceStore, remove_store, store_exists
 
@@ -103,6 +109,10 @@ def run_job(
     runner.tasks = 0
     summary = JobSummary(store=cfg.store)
     wanted = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
+    # a stage whose last tasks still run while the next stage starts (the raster stage's
+    # pyramid and quicklook tasks beside the regions): it is marked complete, before any later
+    # stage, once they are done
+    unfinished: list[tuple[str, dict[str, Any], Pending]] = []
     try:
         for stage in wanted:
             if store.is_complete(stage):
@@ -112,9 +122,13 @@ def run_job(
             if on_stage:
                 on_stage(stage)
             t0 = time.perf_counter()
+            tail: Pending | None = None
             if stage == "ingest":
-                plans = ingest_stage.plan_scans(cfg, runner)
-                results = ingest_stage.run_ingest(plans, store, runner)
+                slicing = None
+                if "sections" in wanted:
+                    slicing = ingest_stage.Slicing(cfg.sections.interval_m,
+                                                   cfg.sections.jump_factor)
+                plans, results = ingest_stage.run_ingest(cfg, store, runner, slicing=slicing)
                 info = {"scans": len(plans), "points": sum(r.points for r in results),
                         "missing": sum(r.missing for r in results),
                         "grid_points": sum(r.points + r.missing for r in results)}
@@ -128,21 +142,50 @@ def run_job(
             elif stage == "raster":
                 from pipeline.stages import raster as raster_stage
 
-                info = raster_stage.run_raster(cfg, store, runner)
+                info, tail = raster_stage.start_raster(cfg, store, runner)
             elif stage == "regions":
                 from pipeline.stages import regions as regions_stage
 
                 info = regions_stage.run_regions(cfg, store, runner)
             else:  # pragma: no cover - STAGES is closed
                 raise AssertionError(stage)
+            if tail is not None and stage != wanted[-1]:
+                # its time stops here: its last tasks run in the next stage's time
+                summary.times_s[stage] = time.perf_counter() - t0
+                unfinished.append((stage, info, tail))
+                continue
+            if tail is not None:
+                tail.wait()
+            _finish_stages(store, summary, unfinished)
             summary.times_s[stage] = time.perf_counter() - t0
-            store.mark_complete(stage, info)
-            store.clear_ledger(stage)
-            summary.stats.update(info)
+            _complete(store, summary, stage, info)
+        _finish_stages(store, summary, unfinished)
     except FurnaceError:
+        for *_, tail in unfinished:
+            tail.cancel()
         if fresh and not store.stages():
             remove_store(cfg.store)  # bad input before anything finished: leave nothing behind
+        raise
+    except BaseException:
+        for *_, tail in unfinished:
+            tail.cancel()
         raise
     store.set_attrs(content_version=uuid.uuid4().hex[:12])
     summary.stats["dask_tasks"] = runner.tasks
     return summary
+
+
+def _complete(store: FurnaceStore, summary: JobSummary, stage: str, info: dict[str, Any]) -> None:
+    store.mark_complete(stage, info)
+    store.clear_ledger(stage)
+    summary.stats.update(info)
+
+
+def _finish_stages(store: FurnaceStore, summary: JobSummary,
+                   unfinished: list[tuple[str, dict[str, Any], Pending]]) -> None:
+    """Wait for the stages still finishing and mark them complete, in stage order."""
+    while unfinished:
+        stage, info, tail = unfinished[0]
+        tail.wait()
+        _complete(store, summary, stage, info)
+        unfinished.pop(0)

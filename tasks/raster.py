@@ -32,10 +32,14 @@ from typing import Any
 import numpy as np
 
 from tasks._jit import ngjit
+from tasks.frame import AxisFrame
 
 __all__ = [
+    "BandBins",
     "MapGrid",
+    "bin_by_band",
     "chunk_ids",
+    "cylindrical_finite",
     "group_by_chunk",
     "merge_min_abs",
     "pixel_from_spacing",
@@ -43,6 +47,7 @@ __all__ = [
     "plan_grid",
     "rasterize_chunk",
     "rasterize_min_abs",
+    "rasterize_pixels_min_abs",
 ]
 
 TWO_PI = 2.0 * math.pi
@@ -567,3 +572,218 @@ def group_by_chunk(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     offsets[:-1] = starts[unique]
     offsets[-1] = starts[-1]
     return order, unique, offsets
+
+
+# --------------------------------------------------------------------------- the raster pass
+# One point tile of the second pass: its finite points to the map frame (``cylindrical_finite``),
+# their differences (the reference surface's), then ``bin_by_band``: each kept point's pixel,
+# computed once in float64, as a flat index into its band's block, grouped by band; a band task
+# scatters them with ``rasterize_pixels_min_abs``. Equivalent to ``rasterize_min_abs`` on the
+# float64 coordinates, band by band.
+
+
+@ngjit
+def _cylindrical_finite(xyz, p, e1, e2, d, theta, z, r):  # pragma: no cover - compiled
+    # tasks.frame._to_cylindrical's arithmetic, term for term (the same bits), on the rows whose
+    # x is finite; returns how many
+    z0 = p[2] / d[2]
+    two_pi = 2.0 * np.pi
+    n = 0
+    for i in range(xyz.shape[0]):
+        x = xyz[i, 0]
+        if not np.isfinite(x):
+            continue
+        vx = x - p[0]
+        vy = xyz[i, 1] - p[1]
+        vz = xyz[i, 2] - p[2]
+        a = vx * e1[0] + vy * e1[1] + vz * e1[2]
+        b = vx * e2[0] + vy * e2[1] + vz * e2[2]
+        t = np.arctan2(b, a)
+        if t < 0.0:
+            t += two_pi
+        if t >= two_pi:
+            t -= two_pi
+        theta[n] = t
+        z[n] = vx * d[0] + vy * d[1] + vz * d[2] + z0
+        r[n] = np.sqrt(a * a + b * b)
+        n += 1
+    return n
+
+
+def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                    np.ndarray]:
+    """Map-frame coordinates of the points whose x is finite (missing returns dropped).
+
+    Parameters
+    ----------
+    frame : AxisFrame
+        The map frame (DESIGN.md section 4).
+    xyz : ndarray
+        (..., 3) world points, metres; a point with a non-finite x is missing.
+
+    Returns
+    -------
+    theta_rad, z_m, r_m : ndarray
+        1-D float64, the finite points in input order; bit for bit
+        ``frame.to_cylindrical(xyz[finite])``.
+    """
+    flat = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64).reshape(-1, 3))
+    e1, e2, d = frame.basis()
+    p = np.asarray(frame.point, dtype=np.float64)
+    theta = np.empty(flat.shape[0])
+    z = np.empty(flat.shape[0])
+    r = np.empty(flat.shape[0])
+    n = int(_cylindrical_finite(flat, p, e1, e2, d, theta, z, r))
+    return theta[:n], z[:n], r[:n]
+
+
+@ngjit
+def _bin_by_band(theta, z, diff, n_theta, n_z, z_min_m, rows_per_m, cols_per_rad, band_cols,
+                 threshold_m, band, pix, counts):  # pragma: no cover - compiled
+    """band[i], pix[i] of every point (-1 when not kept); counts per band."""
+    n_bands = counts.shape[0]
+    for i in range(theta.shape[0]):
+        d = diff[i]
+        band[i] = -1
+        # the float32 that is stored must pass too (a float64 just under the threshold can
+        # round up)
+        if not ((abs(d) <= threshold_m) & (abs(np.float64(np.float32(d))) <= threshold_m)):
+            continue
+        r, c = _pixel_of(theta[i], z[i], n_theta, n_z, z_min_m, rows_per_m, cols_per_rad)
+        if r < 0:
+            continue
+        b = c // band_cols
+        c0 = b * band_cols
+        w = min(band_cols, n_theta - c0)
+        band[i] = b
+        pix[i] = r * w + (c - c0)
+        counts[b] += 1
+    starts = np.zeros(n_bands, dtype=np.int64)
+    for b in range(1, n_bands):
+        starts[b] = starts[b - 1] + counts[b - 1]
+    return starts
+
+
+@ngjit
+def _scatter_bins(band, pix, diff, starts, out_pix, out_diff):  # pragma: no cover - compiled
+    pos = starts.copy()
+    for i in range(band.shape[0]):
+        b = band[i]
+        if b < 0:
+            continue
+        k = pos[b]
+        out_pix[k] = pix[i]
+        out_diff[k] = np.float32(diff[i])
+        pos[b] = k + 1
+
+
+@dataclass(frozen=True, slots=True)
+class BandBins:
+    """Kept points of one tile grouped by map band (see ``bin_by_band``).
+
+    Attributes
+    ----------
+    pixel : ndarray
+        int32 flat index ``row * width + (col - band * band_cols)`` into the point's band block
+        (``n_z`` x ``width``, width = ``band_cols`` except for the last band).
+    diff_m : ndarray
+        float32 signed differences, metres.
+    counts : ndarray
+        int64 points per band; band b's points are rows ``counts[:b].sum()`` on, in input order.
+    """
+
+    pixel: np.ndarray
+    diff_m: np.ndarray
+    counts: np.ndarray
+
+
+def bin_by_band(theta_rad: np.ndarray, z_m: np.ndarray, diff_m: np.ndarray, *, grid: MapGrid,
+                band_cols: int, threshold_m: float) -> BandBins:
+    """Pixel of every point past the threshold test, grouped by band of ``band_cols`` columns.
+
+    A point is kept when it is on the map and ``|diff| <= threshold_m`` holds for its float64 and
+    its float32 value (NaN fails). Its pixel is the module docstring's formula in float64.
+
+    Parameters
+    ----------
+    theta_rad, z_m, diff_m : ndarray
+        1-D float64 (or float32) arrays of equal length: radians, metres, metres.
+    grid : MapGrid
+    band_cols : int
+        Columns per band (the last band may be narrower).
+    threshold_m : float
+        Largest |difference| kept, metres (>= 0).
+
+    Returns
+    -------
+    BandBins
+    """
+    theta, z = _coords(theta_rad, z_m)
+    diff = _as_coord(diff_m, "diff_m")
+    if diff.shape != theta.shape:
+        raise ValueError(f"diff_m {diff.shape} and theta_rad {theta.shape} differ in length")
+    band_cols = int(band_cols)
+    if band_cols < 1:
+        raise ValueError(f"band_cols must be >= 1, got {band_cols}")
+    if grid.n_z * band_cols >= 2**31:
+        raise ValueError(f"a band of {grid.n_z} x {band_cols} pixels overflows int32 indices")
+    if not threshold_m >= 0:
+        raise ValueError(f"threshold_m must be >= 0, got {threshold_m!r}")
+    n_bands = -(-grid.n_theta // band_cols)
+    n = theta.shape[0]
+    band = np.empty(n, dtype=np.int32)
+    pix = np.empty(n, dtype=np.int32)
+    counts = np.zeros(n_bands, dtype=np.int64)
+    starts = _bin_by_band(theta, z, diff, *_grid_args(grid), band_cols, float(threshold_m),
+                          band, pix, counts)
+    total = int(counts.sum())
+    out_pix = np.empty(total, dtype=np.int32)
+    out_diff = np.empty(total, dtype=np.float32)
+    _scatter_bins(band, pix, diff, starts, out_pix, out_diff)
+    return BandBins(out_pix, out_diff, counts)
+
+
+@ngjit
+def _rasterize_pixels(pixel, diff, out):  # pragma: no cover - compiled
+    # the keep rule of _rasterize_min_abs: min (|d|, d), -0.0 stored as +0.0
+    zero = np.float32(0.0)
+    for i in range(pixel.shape[0]):
+        k = pixel[i]
+        v = diff[i] + zero
+        cur = out[k]
+        av = abs(v)
+        ac = abs(cur)
+        take = (av < ac) | (cur != cur) | ((av == ac) & (v < cur))
+        out[k] = v if take else cur
+
+
+def rasterize_pixels_min_abs(pixel: np.ndarray, diff_m: np.ndarray, out: np.ndarray) -> int:
+    """Scatter points binned by ``bin_by_band`` into their band block, keeping min |diff|.
+
+    Parameters
+    ----------
+    pixel : ndarray
+        int32 flat indices into ``out`` (from ``BandBins.pixel``).
+    diff_m : ndarray
+        float32 differences, metres, one per pixel index.
+    out : ndarray
+        The band's 2-D float32 block, C-contiguous and writable, NaN where still empty; updated
+        in place (the same order-independent rule as ``rasterize_min_abs``).
+
+    Returns
+    -------
+    int
+        Points scattered.
+    """
+    pixel = np.asarray(pixel)
+    diff = np.asarray(diff_m)
+    if pixel.dtype != np.int32 or diff.dtype != np.float32 or pixel.shape != diff.shape:
+        raise ValueError("pixel must be int32 and diff_m float32, of one length")
+    if (not isinstance(out, np.ndarray) or out.dtype != np.float32
+            or not out.flags.c_contiguous or not out.flags.writeable):
+        raise ValueError("out must be a writable C-contiguous float32 array")
+    flat = out.reshape(-1)
+    if pixel.size and (int(pixel.min()) < 0 or int(pixel.max()) >= flat.size):
+        raise ValueError(f"pixel indices outside the block of {flat.size} pixels")
+    _rasterize_pixels(pixel, diff, flat)
+    return int(pixel.size)

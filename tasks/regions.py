@@ -354,39 +354,42 @@ def label_band(block: np.ndarray, *, halo: int, sign: int, min_depth_m: float,
         zeros = np.zeros(shape, dtype=np.int32)
         return BandLabels(zeros, 0, np.zeros(shape, dtype=np.bool_),
                           np.zeros(shape, dtype=np.bool_), zeros, 0, np.ones(1, dtype=np.bool_))
-    if gap_px > 0:
-        dil = square_filter(mask.view(bool), gap_px, erode=False)
-        closed = square_filter(dil, gap_px, erode=True).view(np.uint8)
-        dil = dil.view(np.uint8)
-        # nearer a mask pixel (within gap_px) than a healthy one (within 2 gap_px)
-        cap = 2 * gap_px + 1
-        d_mask = chessboard_distance(mask.view(bool), cap)
-        healthy = np.empty(block.shape, dtype=np.uint8)
-        _healthy(block, mask, healthy)
-        d_healthy = chessboard_distance(healthy.view(bool), cap)
-        del healthy
-        nearer = ((d_mask <= gap_px) & (d_mask < d_healthy)
-                  & (d_healthy <= 2 * gap_px)).view(np.uint8)
-        del d_mask, d_healthy
-    else:
-        dil = closed = mask
-        nearer = np.zeros(block.shape, dtype=np.uint8)
     observed = np.empty(shape, dtype=np.bool_)
     filled = np.empty(shape, dtype=np.bool_)
     bridged = np.empty(shape, dtype=np.bool_)
     unfilled = np.empty(shape, dtype=np.bool_)
-    _classify(block, mask, dil, closed, nearer, halo, observed, filled, bridged, unfilled)
-    del dil, closed, nearer
+    if gap_px > 0:
+        # dist_M (capped at 2 g + 1): dil(M) = dist_M <= g; the closing erodes that by g
+        cap = 2 * gap_px + 1
+        d_mask = _chebyshev(mask, cap)
+        dil = d_mask <= gap_px
+        closed = square_filter(dil, gap_px, erode=True).view(np.uint8)
+        del dil
+        healthy = np.empty(block.shape, dtype=np.uint8)
+        _healthy(block, mask, healthy)
+        d_healthy = _chebyshev(healthy, cap)
+        del healthy
+        _classify(block, mask, d_mask, d_healthy, closed, gap_px, halo, observed, filled,
+                  bridged, unfilled)
+        del d_mask, d_healthy, closed
+    else:
+        _classify_no_gap(block, mask, halo, observed, filled, bridged, unfilled)
     labels = np.empty(shape, dtype=np.int32)
     n = int(ndimage.label(bridged, structure=_EIGHT, output=labels))
     del bridged
-    # holes: the other unobserved pixels, 4-connected
-    holes = np.empty(shape, dtype=np.int32)
-    n_holes = int(ndimage.label(unfilled, structure=_FOUR, output=holes))
-    del unfilled
-    bad = np.zeros(n_holes + 1, dtype=np.bool_)
-    _hole_bad(holes, block, mask, halo, bad)
-    return BandLabels(labels, n, observed, filled, holes, n_holes, bad)
+    # holes: the other unobserved pixels, 4-connected (see _label_holes)
+    holes = np.zeros(shape, dtype=np.int32)
+    candidate = np.empty(shape, dtype=np.uint8)
+    foot = (observed | filled).view(np.uint8)
+    edges = block[:, [halo - 1, halo + width]]
+    edge_ok = ~(np.isfinite(edges) & (mask[:, [halo - 1, halo + width]] == 0))
+    count = int(_hole_candidates(unfilled.view(np.uint8), foot, edge_ok.view(np.uint8),
+                                 candidate))
+    del foot
+    bad = np.ones(count + 2, dtype=np.bool_)
+    n_holes = int(_label_holes(unfilled, candidate, count, holes, bad))
+    del unfilled, candidate
+    return BandLabels(labels, n, observed, filled, holes, n_holes, bad[:n_holes + 1].copy())
 
 
 def _hole_neighbours(bl: BandLabels) -> np.ndarray:
@@ -421,42 +424,106 @@ def _healthy(block, mask, out):  # pragma: no cover - compiled
 
 
 @ngjit
-def _classify(block, mask, dil, closed, nearer, halo, observed, filled, bridged,
+def _classify(block, mask, d_mask, d_healthy, closed, g, halo, observed, filled, bridged,
               unfilled):  # pragma: no cover - compiled
-    """Core pixel classes: M, NaN & (closing | nearer), M | (NaN & dil), the other NaN."""
+    """Core pixel classes: M; NaN & (closing | nearer); M | (NaN & dil); the other NaN. With
+    dil = dist_M <= g and nearer = dist_M <= g & dist_M < dist_H <= 2 g."""
     h, w = observed.shape
+    g2 = 2 * g
     for r in range(h):
+        b = block[r, halo:halo + w]
+        m = mask[r, halo:halo + w]
+        dm = d_mask[r, halo:halo + w]
+        dh = d_healthy[r, halo:halo + w]
+        cl = closed[r, halo:halo + w]
+        ob = observed[r]
+        fi = filled[r]
+        br = bridged[r]
+        un = unfilled[r]
         for c in range(w):
-            x = c + halo
-            m = mask[r, x] != 0
-            nan = not np.isfinite(block[r, x])
-            fill = nan & ((closed[r, x] | nearer[r, x]) != 0)
-            observed[r, c] = m
-            filled[r, c] = fill
-            bridged[r, c] = m | (nan & (dil[r, x] != 0))
-            unfilled[r, c] = nan & (not fill)
+            nan = not np.isfinite(b[c])
+            near_m = dm[c] <= g
+            nearer = near_m & (dm[c] < dh[c]) & (dh[c] <= g2)
+            fill = nan & ((cl[c] != 0) | nearer)
+            mm = m[c] != 0
+            ob[c] = mm
+            fi[c] = fill
+            br[c] = mm | (nan & near_m)
+            un[c] = nan & (not fill)
 
 
 @ngjit
-def _chessboard_pass(dist, r_first, r_stop, step):  # pragma: no cover - compiled
-    """One chamfer pass over rows r_first, r_first + step, ... (before r_stop): each row takes
-    the three pixels of the row before it + 1, then is relaxed left to right and back."""
-    w = dist.shape[1]
-    for r in range(r_first, r_stop, step):
-        cur = dist[r]
-        if r != r_first:
-            above = dist[r - step]
-            for c in range(w):
-                v = min(cur[c], above[c] + 1)
-                if c > 0:
-                    v = min(v, above[c - 1] + 1)
-                if c < w - 1:
-                    v = min(v, above[c + 1] + 1)
-                cur[c] = v
-        for c in range(1, w):
-            cur[c] = min(cur[c], cur[c - 1] + 1)
-        for c in range(w - 2, -1, -1):
-            cur[c] = min(cur[c], cur[c + 1] + 1)
+def _classify_no_gap(block, mask, halo, observed, filled, bridged,
+                     unfilled):  # pragma: no cover - compiled
+    """The classes for gap 0: no filling or bridging."""
+    h, w = observed.shape
+    for r in range(h):
+        for c in range(w):
+            mm = mask[r, c + halo] != 0
+            observed[r, c] = mm
+            filled[r, c] = False
+            bridged[r, c] = mm
+            unfilled[r, c] = not np.isfinite(block[r, c + halo])
+
+
+@ngjit
+def _chebyshev_rows(src, cap, out):  # pragma: no cover - compiled
+    """out[r, c] = min(cap, distance along row r to the nearest nonzero src pixel): two sweeps
+    (faster here than any branch-free or windowed form measured)."""
+    h, w = src.shape
+    top = out.dtype.type(cap)
+    for r in range(h):
+        s = src[r]
+        o = out[r]
+        d = top
+        for c in range(w):
+            if s[c]:
+                d = 0
+            elif d < top:
+                d += 1
+            o[c] = d
+        d = top
+        for c in range(w - 1, -1, -1):
+            if s[c]:
+                d = 0
+            elif d < top:
+                d += 1
+            if d < o[c]:
+                o[c] = d
+
+
+@ngjit
+def _chebyshev_cols(hd, cap, out):  # pragma: no cover - compiled
+    """out[r, c] = min over |j| < cap of max(|j|, hd[r + j, c]) (rows inside the array)."""
+    h, w = hd.shape
+    for r in range(h):
+        for c in range(w):
+            out[r, c] = hd[r, c]
+    for j in range(1, cap):
+        jj = out.dtype.type(j)
+        for r in range(h):
+            o = out[r]
+            if r - j >= 0:
+                a = hd[r - j]
+                for c in range(w):
+                    o[c] = min(o[c], max(a[c], jj))
+            if r + j < h:
+                b = hd[r + j]
+                for c in range(w):
+                    o[c] = min(o[c], max(b[c], jj))
+
+
+def _chebyshev(src: np.ndarray, cap: int) -> np.ndarray:
+    """Capped chessboard distance to the nonzero pixels of a 2-D uint8 array (uint8 output when
+    ``cap`` fits it, else uint16). Separable: the distance along each row, then the minimum over
+    the rows within ``cap`` of max(row offset, that distance), which is exactly
+    min over sources of max(|dr|, |dc|)."""
+    dtype = np.uint8 if cap <= 254 else np.uint16
+    along = np.empty(src.shape, dtype=dtype)
+    _chebyshev_rows(src, cap, along)
+    out = np.empty(src.shape, dtype=dtype)
+    _chebyshev_cols(along, cap, out)
+    return out
 
 
 def chessboard_distance(mask: np.ndarray, cap: int) -> np.ndarray:
@@ -480,32 +547,115 @@ def chessboard_distance(mask: np.ndarray, cap: int) -> np.ndarray:
         raise ValueError(f"mask must be 2-D, got shape {mask.shape}")
     if not 1 <= cap <= 65534:
         raise ValueError(f"cap must be in 1..65534, got {cap}")
-    dist = np.where(mask, np.uint16(0), np.uint16(cap))
-    h = mask.shape[0]
-    _chessboard_pass(dist, 0, h, 1)
-    _chessboard_pass(dist, h - 1, -1, -1)
-    return dist
+    return _chebyshev(np.ascontiguousarray(mask).view(np.uint8), int(cap)).astype(np.uint16)
+
+
+# Holes. Most unobserved pixels of a sparse map form tiny NaN components next to observed
+# healthy pixels: bad holes, which never count. A good hole's pixels all lie in C, the
+# *candidates*: unobserved unfilled pixels whose runs of such pixels along their column end
+# above and below at footprint pixels (not at a healthy pixel, not at the top or bottom row), and
+# along their row at footprint pixels or at the band's border columns, past which the halo pixel
+# is not healthy. (From a good hole's pixel, walking any way through the hole ends at one of its
+# neighbours, which are all footprint.) So only C is labelled: a component of C next to an
+# unfilled pixel outside C belongs to a component that is not all in C, a bad one; the others
+# are exactly the good holes and the bad holes that lie in C. The unfilled pixels outside C on
+# the border columns, which the merge needs to join holes across band borders, all get one more
+# label, bad: joining a neighbour's hole to it marks that hole bad, as joining it to its own
+# bad component would.
 
 
 @ngjit
-def _hole_bad(holes, block, mask, halo, bad):  # pragma: no cover - compiled
-    """bad[h] = hole h touches the top / bottom row or a healthy pixel (4-neighbours, halo
-    columns included)."""
-    h, w = holes.shape
-    bad[0] = True
+def _hole_candidates(unfilled, foot, edge_ok, cand):  # pragma: no cover - compiled
+    """cand = the candidate pixels C (see above; uint8 0/1 inputs: unfilled, footprint, and per
+    row whether the halo pixel past each border column is not healthy); returns how many."""
+    h, w = unfilled.shape
+    one = np.uint8(1)
+    # down the rows: the run above ends at a footprint pixel (state of the pixel above), ...
+    state = np.zeros(w, dtype=np.uint8)
     for r in range(h):
+        u = unfilled[r]
+        o = cand[r]
+        if r > 0:
+            up = unfilled[r - 1]
+            fp = foot[r - 1]
+            for c in range(w):
+                state[c] = (up[c] & state[c]) | ((one - up[c]) & fp[c])
         for c in range(w):
-            k = holes[r, c]
-            if k == 0 or bad[k]:
-                continue
-            if r == 0 or r == h - 1:
-                bad[k] = True
-                continue
-            x = c + halo
-            for rr, xx in ((r - 1, x), (r + 1, x), (r, x - 1), (r, x + 1)):
-                if np.isfinite(block[rr, xx]) and mask[rr, xx] == 0:
-                    bad[k] = True
-                    break
+            o[c] = u[c] & state[c]
+        # ... along the row: the run on the left ends at a footprint pixel or the border
+        ok = edge_ok[r, 0]
+        for c in range(1, w):
+            ok = (u[c - 1] & ok) | ((one - u[c - 1]) & foot[r, c - 1])
+            o[c] &= ok
+        o[0] &= edge_ok[r, 0]
+    # up the rows: the run below; right to left: the run on the right
+    state[:] = 0
+    n = 0
+    for r in range(h - 1, -1, -1):
+        o = cand[r]
+        u = unfilled[r]
+        if r < h - 1:
+            dn = unfilled[r + 1]
+            fd = foot[r + 1]
+            for c in range(w):
+                state[c] = (dn[c] & state[c]) | ((one - dn[c]) & fd[c])
+        for c in range(w):
+            o[c] &= state[c]
+        ok = edge_ok[r, 1]
+        o[w - 1] &= ok
+        for c in range(w - 2, -1, -1):
+            ok = (u[c + 1] & ok) | ((one - u[c + 1]) & foot[r, c + 1])
+            o[c] &= ok
+        for c in range(w):
+            n += o[c]
+    return n
+
+
+@ngjit
+def _label_holes(unfilled, cand, count, holes, bad):  # pragma: no cover - compiled
+    """Label the components of C 1..k (4-connected, numbered in raster order of their first
+    pixel), bad[k] when next to an unfilled pixel outside C; label k + 1 (bad) on the unfilled
+    pixels outside C in the border columns, if any. Returns the number of labels."""
+    h, w = unfilled.shape
+    stack = np.empty(max(count, 1), dtype=np.int64)
+    k = 0
+    if count > 0:
+        for r0 in range(h):
+            for c0 in range(w):
+                if cand[r0, c0] == 0 or holes[r0, c0] != 0:
+                    continue
+                k += 1
+                bad[k] = False
+                holes[r0, c0] = k
+                top = 0
+                stack[top] = r0 * w + c0
+                top += 1
+                while top > 0:
+                    top -= 1
+                    r = stack[top] // w
+                    c = stack[top] % w
+                    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                        rr = r + dr
+                        cc = c + dc
+                        if rr < 0 or rr >= h or cc < 0 or cc >= w or not unfilled[rr, cc]:
+                            continue
+                        if cand[rr, cc] == 0:
+                            bad[k] = True
+                        elif holes[rr, cc] == 0:
+                            holes[rr, cc] = k
+                            stack[top] = rr * w + cc
+                            top += 1
+    outside = k + 1
+    used = False
+    for r in range(h):
+        for c in (0, w - 1):
+            if unfilled[r, c] and cand[r, c] == 0:
+                holes[r, c] = outside
+                used = True
+    if used:
+        bad[outside] = True
+        return outside
+    return k
 
 
 @ngjit

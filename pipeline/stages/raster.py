@@ -2,12 +2,16 @@
 
 1. *bin*: one task per point tile (a Zarr chunk of ``points/<k>``) reads its points once, takes
    them to the map frame, measures each one's difference to every method's reference surface,
-   drops those past the threshold, and stages per method (theta, z, difference) grouped by map
-   *band* (a full-height strip of whole chunks around theta);
+   drops those past the threshold, and stages per method each kept point's pixel (a flat index
+   into its *band*, a full-height strip of whole chunks around theta, computed once in float64)
+   and its float32 difference, grouped by band (``tasks.raster.bin_by_band``); the driver creates
+   the map arrays while these run;
 2. *band*: one task per band gathers that band's points from every staged tile, keeps the
    difference of smallest magnitude per pixel, and writes the band's chunks of level 0 and of
    every pyramid level at which the band still covers whole chunks;
-3. *pyramid*: the remaining (small) levels from the last band level.
+3. *pyramid*: one task per method writes the remaining (small) levels from the last band level
+   and the quicklook. Level 0 is complete before they start, so ``start_raster`` returns them
+   running and the job starts the regions stage beside them.
 
 Each task owns whole output chunks; no two write the same chunk; no process holds the map.
 """
@@ -22,14 +26,21 @@ import numpy as np
 
 from pipeline.config import JobConfig
 from pipeline.plancheck import check_disjoint
-from pipeline.runner import Runner
+from pipeline.runner import Pending, Runner
 from storage import maps
-from storage.quicklook import write_quicklook
+from storage.quicklook import quicklook_png
 from storage.store import FurnaceStore
 from tasks.frame import AxisFrame
 from tasks.profile import profile_radius, segments_from_dicts
 from tasks.pyramid import downsample2, pyramid_shapes
-from tasks.raster import MapGrid, chunk_ids, group_by_chunk, pixel_from_spacing, plan_grid, rasterize_min_abs
+from tasks.raster import (
+    MapGrid,
+    bin_by_band,
+    cylindrical_finite,
+    pixel_from_spacing,
+    plan_grid,
+    rasterize_pixels_min_abs,
+)
 from tasks.surfaces import surface_class
 
 STAGE = "raster"
@@ -58,7 +69,9 @@ class RasterPlan:
         return min(int(math.log2(self.band_chunks)), len(self.shapes) - 1)
 
 
-def plan_raster(cfg: JobConfig, store: FurnaceStore, n_workers: int) -> RasterPlan:
+def plan_raster(cfg: JobConfig, store: FurnaceStore, n_workers: int,
+                band_chunks: int | None = None) -> RasterPlan:
+    """The map grid and its bands (``band_chunks`` given: as a resumed run recorded)."""
     segments = segments_from_dicts(store.attrs["segments"])
     z_min, z_max = segments[0].z_min, segments[-1].z_max
     zs = np.linspace(z_min, z_max, 64)
@@ -79,6 +92,8 @@ def plan_raster(cfg: JobConfig, store: FurnaceStore, n_workers: int) -> RasterPl
     # a band's height x width float32 must stay well under a worker's memory
     while band > 1 and grid.n_z * chunk * band * 4 > 400e6:
         band //= 2
+    if band_chunks is not None:
+        band = int(band_chunks)
     shapes = tuple(pyramid_shapes((grid.n_z, grid.n_theta), maps.TILE))
     return RasterPlan(grid, chunk, band, shapes)
 
@@ -97,31 +112,26 @@ class BinJob:
 def bin_tile(job: BinJob, store_url: str, references: dict[str, dict[str, Any]],
              axis: dict[str, Any], plan: RasterPlan, threshold_m: float) -> dict[str, list[int]]:
     """Measure one point tile against every method's reference (the points are read and taken
-    to the map frame once) and stage each method's points by band; returns band counts."""
+    to the map frame once) and stage each method's kept points by band, as their pixel in the
+    band's block and their difference; returns band counts."""
     store = FurnaceStore.open(store_url, mode="r+")
-    xyz = store.read_xyz(job.k, job.c0, job.c1).reshape(-1, 3)
-    xyz = xyz[np.isfinite(xyz[:, 0])]
-    theta_all, z_all, r_all = AxisFrame.from_dict(axis).to_cylindrical(xyz)
+    xyz = store.read_xyz(job.k, job.c0, job.c1)
+    theta, z, r = cylindrical_finite(AxisFrame.from_dict(axis), xyz)
+    del xyz
     out: dict[str, list[int]] = {}
     for method, params in references.items():
-        diff = surface_class(method).from_params(params).difference(theta_all, z_all, r_all)
-        keep = np.abs(diff) <= threshold_m
-        theta, z, diff = theta_all[keep], z_all[keep], diff[keep]
-        band = chunk_ids(theta, z, grid=plan.grid, chunk_shape=(plan.grid.n_z, plan.band_cols))
-        order, unique, offsets = group_by_chunk(band)
-        counts = np.zeros(plan.n_bands, dtype=np.int64)
-        counts[unique] = np.diff(offsets)
-        store.write_staged(job.key(method), {
-            # float32 keeps 0.03 mm in z up to 500 m and 2 um round a 6 m wall: far under a pixel
-            "theta": theta[order].astype(np.float32), "z": z[order].astype(np.float32),
-            "diff": diff[order].astype(np.float32)}, counts)
-        out[method] = counts.tolist()
+        diff = surface_class(method).from_params(params).difference(theta, z, r)
+        bins = bin_by_band(theta, z, diff, grid=plan.grid, band_cols=plan.band_cols,
+                           threshold_m=threshold_m)
+        store.write_staged(job.key(method), {"pixel": bins.pixel, "diff": bins.diff_m},
+                           bins.counts)
+        out[method] = bins.counts.tolist()
     store.mark_task_done(STAGE, f"bin-s{job.k}-t{job.tile}", out)
     return out
 
 
 def band_task(b: int, store_url: str, method: str, plan: RasterPlan, keys: list[str],
-              starts: list[int], counts: list[int], threshold_m: float) -> int:
+              starts: list[int], counts: list[int]) -> int:
     """Rasterise band ``b`` from the staged tiles and write its chunks of levels 0..band_levels."""
     store = FurnaceStore.open(store_url, mode="r+")
     col0 = b * plan.band_cols
@@ -129,9 +139,8 @@ def band_task(b: int, store_url: str, method: str, plan: RasterPlan, keys: list[
     block = np.full((plan.grid.n_z, width), np.nan, dtype=np.float32)
     stored = 0
     for key, start, n in zip(keys, starts, counts, strict=True):
-        pts = store.read_staged(key, ["theta", "z", "diff"], start, start + n)
-        stored += rasterize_min_abs(pts["theta"], pts["z"], pts["diff"], block, grid=plan.grid,
-                                    row0=0, col0=col0, threshold_m=threshold_m)
+        pts = store.read_staged(key, ["pixel", "diff"], start, start + n)
+        stored += rasterize_pixels_min_abs(pts["pixel"], pts["diff"], block)
     maps.write_block(store, method, 0, 0, col0, block)
     for level in range(1, plan.band_levels + 1):
         block = downsample2(block)
@@ -150,6 +159,7 @@ def pyramid_rest(store: FurnaceStore, method: str, plan: RasterPlan) -> None:
 
 
 def quicklook(store: FurnaceStore, method: str, plan: RasterPlan) -> str:
+    """Write ``quicklook/<method>.png`` from the pyramid level that fits the picture."""
     # the largest level that fits the picture; a coarser one while sparse points leave most
     # pixels empty (the downsampling averages neighbours into a readable picture)
     level = next((lv for lv, (_h, w) in enumerate(plan.shapes) if w <= QUICKLOOK_WIDTH),
@@ -159,22 +169,30 @@ def quicklook(store: FurnaceStore, method: str, plan: RasterPlan) -> str:
            and np.isfinite(img).mean() < 0.5):
         level += 1
         img = maps.read_block(store, method, level, slice(None), slice(None))
-    import io
-    import os
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, f"{method}.png")
-        g = plan.grid
-        write_quicklook(path, img, z_min_m=g.z_min_m, z_max_m=g.z_min_m + g.n_z * g.pixel_z_m,
-                        title=f"{method} difference map ({plan.shapes[0][0]} x {plan.shapes[0][1]} px)")
-        with open(path, "rb") as f:
-            data = io.BytesIO(f.read()).getvalue()
+    g = plan.grid
+    data = quicklook_png(img, z_min_m=g.z_min_m, z_max_m=g.z_min_m + g.n_z * g.pixel_z_m,
+                         title=f"{method} difference map ({plan.shapes[0][0]} x "
+                               f"{plan.shapes[0][1]} px)")
     return store.write_file(f"quicklook/{method}.png", data)
 
 
-def run_raster(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, Any]:
-    plan = plan_raster(cfg, store, runner.n_workers)
+def finish_map(method: str, store_url: str, plan: RasterPlan) -> None:
+    """The pyramid levels past the band levels and the quicklook (one task per method)."""
+    store = FurnaceStore.open(store_url, mode="r+")
+    pyramid_rest(store, method, plan)
+    quicklook(store, method, plan)
+
+
+def start_raster(cfg: JobConfig, store: FurnaceStore,
+                 runner: Runner) -> tuple[dict[str, Any], Pending]:
+    """Level 0 and the band levels of every method's map; returns the stage's numbers and the
+    still running tasks that finish the pyramids and quicklooks (level 0 is complete, so the
+    regions stage can start beside them). The stage is complete when they are."""
+    done = store.done_tasks(STAGE)
+    if "maps" not in done:
+        done = {}
+    recorded = done.get("maps", {}).get("band_chunks")
+    plan = plan_raster(cfg, store, runner.n_workers, band_chunks=recorded)
     axis = store.attrs["axis"]
     jobs = []
     for k in range(store.scan_count()):
@@ -185,43 +203,46 @@ def run_raster(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str,
     info: dict[str, Any] = {"map_rows": g.n_z, "map_cols": g.n_theta,
                             "pixel_mm": round(g.pixel_z_m * 1000, 3),
                             "levels": len(plan.shapes)}
-    levels = maps.level_geometry(plan.shapes, z_min_m=g.z_min_m, pixel_z_m=g.pixel_z_m,
-                                 pixel_theta_rad=g.pixel_theta_rad)
-    done = store.done_tasks(STAGE)
-    if "maps" not in done:
-        for method in cfg.methods:
-            maps.create_map(store, method, levels, chunk=plan.chunk,
-                            attrs={"threshold_m": cfg.raster.threshold_m, "grid": g.to_dict()})
-        store.mark_task_done(STAGE, "maps", g.to_dict())
-        done = {}
-    references = {m: store.read_reference(m) for m in cfg.methods}
-    # one pass over the points for every method
-    todo = [j for j in jobs if f"bin-s{j.k}-t{j.tile}" not in done]
-    fresh = iter(runner.map("bin", bin_tile, todo, store.url, references, axis, plan,
-                            cfg.raster.threshold_m))
-    per_tile = []
-    for j in jobs:
-        mark = done.get(f"bin-s{j.k}-t{j.tile}")
-        per_tile.append(next(fresh) if mark is None else mark)
-    items = []
-    for method in cfg.methods:
-        counts = [np.asarray(t[method], dtype=np.int64) for t in per_tile]
-        for b in range(plan.n_bands):
-            keys, starts, ns = [], [], []
-            for job, c in zip(jobs, counts, strict=True):
-                if c[b] > 0:
-                    keys.append(job.key(method))
-                    starts.append(int(c[:b].sum()))
-                    ns.append(int(c[b]))
-            if f"{method}-band-{b}" not in done:
-                items.append((method, b, keys, starts, ns))
     for level in range(plan.band_levels + 1):
         h, w = plan.shapes[level]
         bw = plan.band_cols >> level
         check_disjoint(f"raster level {level}",
                        [((0, b * bw), (h, min((b + 1) * bw, w))) for b in range(plan.n_bands)],
                        (plan.chunk, plan.chunk), (h, w))
-    stored = runner.map("map", _band_item, items, store.url, plan, cfg.raster.threshold_m)
+    references = {m: store.read_reference(m) for m in cfg.methods}
+    # one pass over the points for every method; the maps are created while it runs (the
+    # bin tasks only stage)
+    todo = [j for j in jobs if f"bin-s{j.k}-t{j.tile}" not in done]
+    bins = runner.submit("bin", bin_tile, todo, store.url, references, axis, plan,
+                         cfg.raster.threshold_m)
+    try:
+        if "maps" not in done:
+            levels = maps.level_geometry(plan.shapes, z_min_m=g.z_min_m, pixel_z_m=g.pixel_z_m,
+                                         pixel_theta_rad=g.pixel_theta_rad)
+            for method in cfg.methods:
+                maps.create_map(store, method, levels, chunk=plan.chunk,
+                                attrs={"threshold_m": cfg.raster.threshold_m,
+                                       "grid": g.to_dict()})
+            store.mark_task_done(STAGE, "maps", {**g.to_dict(), "band_chunks": plan.band_chunks})
+        fresh = iter(bins.result())
+    except BaseException:
+        bins.cancel()
+        raise
+    per_tile = []
+    for j in jobs:
+        mark = done.get(f"bin-s{j.k}-t{j.tile}")
+        per_tile.append(next(fresh) if mark is None else mark)
+    items = []
+    for method in cfg.methods:
+        counts = np.array([t[method] for t in per_tile], dtype=np.int64).reshape(len(jobs), -1)
+        starts = np.cumsum(counts, axis=1) - counts
+        for b in range(plan.n_bands):
+            if f"{method}-band-{b}" in done:
+                continue
+            has = np.flatnonzero(counts[:, b] > 0)
+            items.append((method, b, [jobs[t].key(method) for t in has],
+                          [int(starts[t, b]) for t in has], [int(counts[t, b]) for t in has]))
+    stored = runner.map("map", _band_item, items, store.url, plan)
     mapped = dict.fromkeys(cfg.methods, 0)
     for (method, *_rest), n in zip(items, stored, strict=True):
         mapped[method] += int(n)
@@ -229,14 +250,20 @@ def run_raster(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str,
         if "-band-" in k:
             mapped[k.split("-band-")[0]] += int(v)
     for method in cfg.methods:
-        pyramid_rest(store, method, plan)
         store.remove_staging(f"raster-{method}")
-        quicklook(store, method, plan)
         info[f"points_mapped_{method}"] = mapped[method]
+    tail = runner.submit("pyramid", finish_map, list(cfg.methods), store.url, plan)
+    return info, tail
+
+
+def run_raster(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, Any]:
+    """The whole stage (``start_raster`` and its pyramid/quicklook tasks)."""
+    info, tail = start_raster(cfg, store, runner)
+    tail.wait()
     return info
 
 
 def _band_item(item: tuple[str, int, list[str], list[int], list[int]], store_url: str,
-               plan: RasterPlan, threshold_m: float) -> int:
+               plan: RasterPlan) -> int:
     method, b, keys, starts, ns = item
-    return band_task(b, store_url, method, plan, keys, starts, ns, threshold_m)
+    return band_task(b, store_url, method, plan, keys, starts, ns)

@@ -51,6 +51,10 @@ from tasks.surfaces import surface_class
 
 #: pixels (height x width incl. halo) a band task holds at most (~20 bytes each at the peak)
 BAND_PIXELS = 16_000_000
+#: bands per worker when memory allows: enough that the last tasks (and the raster stage's
+#: pyramid tasks, which run beside these) leave little idle time, each still ~0.2 s of work on
+#: a 20 Mpx map; the halo adds 2 x 2 gap_px columns per band
+BANDS_PER_WORKER = 3
 
 #: columns of the CSV output, in order (``bbox`` is split into its four numbers)
 CSV_COLUMNS = ("id", "kind", "area_m2", "mean_depth_m", "max_depth_m", "volume_m3",
@@ -96,7 +100,7 @@ def plan_regions(
         The same in pixels (overrides ``gap_m``).
     band_cols : int, optional
         Band width in columns (default: whole chunks, as wide as memory allows while giving
-        every worker two bands).
+        every worker ``BANDS_PER_WORKER`` bands).
     n_workers : int
         Workers that will run the bands.
     """
@@ -108,7 +112,7 @@ def plan_regions(
     if band_cols is None:
         n_chunks = math.ceil(lv.n_theta / chunk)
         fit = max(1, (BAND_PIXELS // max(lv.n_z, 1) - 2 * rule.halo) // chunk)
-        per = max(1, math.ceil(n_chunks / (2 * max(1, n_workers))))
+        per = max(1, math.ceil(n_chunks / (BANDS_PER_WORKER * max(1, n_workers))))
         band_cols = chunk * max(1, min(fit, per))
     return RegionsPlan(method, grid, rule, float(gap_m) if gap_px is None else g * lv.pixel_z_m,
                        tuple(band_layout(lv.n_theta, int(band_cols))))

@@ -7,9 +7,12 @@ import math
 import numpy as np
 import pytest
 
+from tasks.frame import AxisFrame
 from tasks.raster import (
     MapGrid,
+    bin_by_band,
     chunk_ids,
+    cylindrical_finite,
     group_by_chunk,
     merge_min_abs,
     pixel_from_spacing,
@@ -17,6 +20,7 @@ from tasks.raster import (
     plan_grid,
     rasterize_chunk,
     rasterize_min_abs,
+    rasterize_pixels_min_abs,
 )
 
 GRID = MapGrid(n_theta=37, n_z=23, z_min_m=-1.0, pixel_z_m=0.1)
@@ -353,3 +357,105 @@ def test_group_by_chunk_edge_cases():
     np.testing.assert_array_equal(offsets2, offsets)
     with pytest.raises(ValueError, match="integer"):
         group_by_chunk(np.zeros(3))
+
+
+# ----------------------------------------------------------------- the raster pass
+
+
+def test_cylindrical_finite_is_to_cylindrical_of_the_finite_points_bit_for_bit():
+    rng = np.random.default_rng(11)
+    frame = AxisFrame.from_arrays(np.array([500_123.4, 6_200_456.7, 12.3]),
+                                  np.array([0.01, -0.02, 1.0]))
+    xyz = rng.normal(0, 5, (37, 23, 3)) + np.array([500_123.4, 6_200_456.7, 15.0])
+    xyz[rng.random((37, 23)) < 0.2] = np.nan
+    xyz[0, 0, 0] = np.inf
+    xyz[1, 1] = frame.point  # on the axis: theta of atan2(0, 0)
+    theta, z, r = cylindrical_finite(frame, xyz)
+    flat = xyz.reshape(-1, 3)
+    keep = np.isfinite(flat[:, 0])
+    t0, z0, r0 = frame.to_cylindrical(flat[keep])
+    assert theta.size == keep.sum() > 0
+    for got, want in ((theta, t0), (z, z0), (r, r0)):
+        assert got.tobytes() == want.tobytes()
+    assert np.all((theta >= 0) & (theta < 2 * np.pi))
+
+
+def naive_bins(theta, z, diff, grid, band_cols, threshold):
+    """(band, flat pixel in the band block, float32 diff) of every kept point, in input order."""
+    out = []
+    for t, zz, d in zip(theta.tolist(), z.tolist(), diff.tolist(), strict=True):
+        if not (abs(d) <= threshold and abs(float(np.float32(d))) <= threshold):
+            continue
+        r, c = naive_pixel(t, zz, grid)
+        if r < 0:
+            continue
+        b = c // band_cols
+        width = min(band_cols, grid.n_theta - b * band_cols)
+        out.append((b, r * width + c - b * band_cols, np.float32(d)))
+    return out
+
+
+@pytest.mark.parametrize("band_cols", [1, 5, 16, 37, 100])
+def test_bin_by_band_matches_naive(band_cols):
+    rng = np.random.default_rng(band_cols)
+    theta, z, diff = random_points(rng, 4000, GRID)
+    theta[::53] += 2 * np.pi   # wrapped back onto the map
+    theta[1::61] = np.nan
+    diff[::97] = np.nan
+    # at the threshold in float64, over it once stored as float32: not kept
+    assert np.float64(np.float32(0.3)) > 0.3
+    diff[2::71] = 0.3
+    bins = bin_by_band(theta, z, diff, grid=GRID, band_cols=band_cols, threshold_m=0.3)
+    want = naive_bins(theta, z, diff, GRID, band_cols, 0.3)
+    n_bands = -(-GRID.n_theta // band_cols)
+    assert bins.counts.tolist() == [sum(1 for b, _, _ in want if b == k) for k in range(n_bands)]
+    got = list(zip(np.repeat(np.arange(n_bands), bins.counts).tolist(), bins.pixel.tolist(),
+                   bins.diff_m.tolist(), strict=True))
+    # grouped by band, input order within a band
+    expect = sorted(want, key=lambda x: x[0])
+    assert got == [(b, p, float(d)) for b, p, d in expect]
+    assert bins.pixel.dtype == np.int32 and bins.diff_m.dtype == np.float32
+
+
+def test_banded_pixels_rasterise_like_rasterize_min_abs():
+    rng = np.random.default_rng(5)
+    theta, z, diff = random_points(rng, 20000, GRID, diff_scale=0.1)
+    diff = np.round(diff, 3)  # exact ties of both signs
+    diff[::7] = -0.0
+    diff[1::13] = 0.3  # kept in float64, not once stored as float32 (0.30000001)
+    whole = np.full(GRID.shape, np.nan, dtype=np.float32)
+    # the float32 differences, as the banded pass stores them, on the float64 coordinates
+    n_whole = rasterize_min_abs(theta, z, diff.astype(np.float32), whole, grid=GRID, row0=0,
+                                col0=0, threshold_m=0.3)
+    for band_cols in (6, 37):
+        bins = bin_by_band(theta, z, diff, grid=GRID, band_cols=band_cols, threshold_m=0.3)
+        start = np.concatenate([[0], np.cumsum(bins.counts)])
+        parts, stored = [], 0
+        for b in range(bins.counts.size):
+            c0 = b * band_cols
+            block = np.full((GRID.n_z, min(band_cols, GRID.n_theta - c0)), np.nan, np.float32)
+            sel = slice(start[b], start[b + 1])
+            # in two halves, as from two staged tiles
+            half = (start[b] + start[b + 1]) // 2
+            stored += rasterize_pixels_min_abs(bins.pixel[start[b]:half],
+                                               bins.diff_m[start[b]:half], block)
+            stored += rasterize_pixels_min_abs(bins.pixel[half:sel.stop],
+                                               bins.diff_m[half:sel.stop], block)
+            parts.append(block)
+        assert stored == n_whole
+        assert np.concatenate(parts, axis=1).tobytes() == whole.tobytes()
+
+
+def test_banded_raster_validates():
+    bins = bin_by_band(np.array([0.1]), np.array([0.0]), np.array([0.01]), grid=GRID,
+                       band_cols=10, threshold_m=0.3)
+    block = np.full((GRID.n_z, 10), np.nan, np.float32)
+    with pytest.raises(ValueError, match="outside the block"):
+        rasterize_pixels_min_abs(np.array([GRID.n_z * 10], np.int32), bins.diff_m, block)
+    with pytest.raises(ValueError, match="int32"):
+        rasterize_pixels_min_abs(bins.pixel.astype(np.int64), bins.diff_m, block)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        rasterize_pixels_min_abs(bins.pixel, bins.diff_m, block[:, ::2])
+    with pytest.raises(ValueError, match="band_cols"):
+        bin_by_band(np.zeros(1), np.zeros(1), np.zeros(1), grid=GRID, band_cols=0,
+                    threshold_m=0.3)

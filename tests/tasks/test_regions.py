@@ -16,6 +16,7 @@ from tasks.regions import (
     RegionRule,
     band_layout,
     band_partials,
+    chessboard_distance,
     gap_pixels,
     halo_columns,
     merge_partials,
@@ -545,3 +546,45 @@ def test_merge_checks_its_input():
         merge_partials(parts[:2], grid, rule)
     with pytest.raises(ValueError, match="kind"):
         band_partials(d, col0=0, grid=grid, rule=rule, kind="rust", evaluate=cylinder())
+
+
+# ----------------------------------------------------------------------------- fast kernels
+def test_chessboard_distance_matches_a_brute_force_minimum():
+    rng = np.random.default_rng(21)
+    for shape, p, cap in [((13, 29), 0.05, 4), ((31, 7), 0.01, 9), ((1, 17), 0.2, 3),
+                          ((9, 1), 0.2, 2), ((6, 6), 0.0, 5), ((20, 20), 1.0, 1),
+                          ((11, 14), 0.03, 300)]:
+        m = rng.random(shape) < p
+        src = np.argwhere(m)
+        want = np.full(shape, cap, dtype=np.int64)
+        for r, c in np.ndindex(*shape):
+            if src.size:
+                d = np.max(np.abs(src - (r, c)), axis=1).min()
+                want[r, c] = min(int(d), cap)
+        got = chessboard_distance(m, cap)
+        assert got.dtype == np.uint16
+        np.testing.assert_array_equal(got, want)
+
+
+def test_holes_across_band_borders_match_the_naive_reference():
+    """A region with NaN holes inside it that cross band borders (filled), and NaN channels
+    that cross band borders and reach healthy wall, or the top row, only in another band (not
+    filled): every band width gives the naive reference's regions."""
+    n_z, n_theta = 40, 90
+    grid = make_grid(n_z, n_theta, pixel_z_m=0.05)
+    d = healthy_map(n_z, n_theta, seed=9, noise_m=0.005)
+    d[5:35, 10:80] = 0.08
+    d[10:16, 15:70] = np.nan      # a long hole: enclosed, crosses many band borders
+    d[20:30, 30:33] = np.nan      # a small enclosed hole
+    d[24:27, 33:76] = np.nan      # a channel out to the healthy wall at column 80
+    d[24:27, 76:80] = np.nan
+    d[0:9, 50:53] = np.nan        # a channel from the top row down into the region
+    d[30:33, 60:62] = np.nan      # a small hole touching the region's lower rim
+    d[8:12, 0:4] = np.nan         # NaN across theta = 0 next to healthy wall
+    for gap in (0, 1, 2):
+        rule = RegionRule(0.05, gap, 0.0)
+        want = [r for kind in KINDS for r in naive_regions(d, grid, rule, cylinder(), kind)]
+        assert any(r["n_filled"] > 0 for r in want) or gap == 0
+        for band_cols in (None, 1, 7, 16, 45, 89):
+            got = regions_of_map(d, grid, rule, cylinder(), band_cols=band_cols)
+            assert_same_regions(got, want)

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_inline
 from tasks.profile import Segment
 from tasks.surfaces.base import ReducibleFit, ReferenceSurface, flat_points
 from tasks.surfaces.spline_basis import (
@@ -56,7 +56,6 @@ from tasks.surfaces.spline_basis import (
     _cell_at,
     _cell_basis,
     _contract,
-    _inline,
     _profile_at,
     _span_theta,
     _span_z,
@@ -341,7 +340,7 @@ def _check_points(theta_rad: np.ndarray, z_m: np.ndarray, r_m: np.ndarray
 # kernels
 
 
-@_inline
+@ngjit_inline
 def _region_of(bounds, z):  # pragma: no cover - compiled
     """``segment_index`` of one height: the number of bounds <= z."""
     k = 0

@@ -73,7 +73,7 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_inline
 from tasks.profile import Segment
 from tasks.surfaces.base import ReferenceSurface
 from tasks.surfaces.revolution import (
@@ -81,7 +81,6 @@ from tasks.surfaces.revolution import (
     offset_profile_difference,
     segment_table,
 )
-from tasks.surfaces.spline_basis import _inline
 
 logger = logging.getLogger(__name__)
 
@@ -505,7 +504,7 @@ _CYLINDER, _CONE, _TORUS = 0, 1, 2
 _LM_MAX_ITER = 400
 
 
-@_inline
+@ngjit_inline
 def _section_row(p, cone, c, sn, cpsi, qx, qy, dz, jrow):  # pragma: no cover - compiled
     """d~ of one point (module docstring, cylinder or cone) and its gradient in ``jrow``."""
     rho = p[0]
@@ -532,7 +531,7 @@ def _section_row(p, cone, c, sn, cpsi, qx, qy, dz, jrow):  # pragma: no cover - 
     return cpsi * d
 
 
-@_inline
+@ngjit_inline
 def _torus_row(p, sign, x, y, z, jrow):  # pragma: no cover - compiled
     """d~ of one point (module docstring, torus) and its gradient in ``jrow``."""
     dx = x - p[0]
@@ -551,14 +550,14 @@ def _torus_row(p, sign, x, y, z, jrow):  # pragma: no cover - compiled
     return sign * (e2 - tube * tube) / (2.0 * tube)
 
 
-@_inline
+@ngjit_inline
 def _row(kind, p, sign, c, sn, cpsi, d0, d1, d2, jrow):  # pragma: no cover - compiled
     if kind == _TORUS:
         return _torus_row(p, sign, d0, d1, d2, jrow)
     return _section_row(p, kind == _CONE, c, sn, cpsi, d0, d1, d2, jrow)
 
 
-@_inline
+@ngjit_inline
 def _chart(kind, p):  # pragma: no cover - compiled
     """cos phi, sin phi and cos psi of a section model's parameters (unused for a torus)."""
     if kind == _TORUS:

@@ -40,10 +40,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import numba
 import numpy as np
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_inline
 from tasks.profile import Segment
 
 KIND_CODES = {"cylinder": 0, "cone": 1, "torus": 2}
@@ -68,7 +67,7 @@ _C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015
 _C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
 
 
-@numba.njit(nogil=True, cache=True, inline="always")
+@ngjit_inline
 def sincos(theta):  # pragma: no cover - compiled
     """(sin theta, cos theta) of a finite angle in radians (numba; see above)."""
     kf = math.floor(theta * _INV_PIO2 + 0.5)

@@ -72,7 +72,7 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_inline
 from tasks.profile import Segment, segments_from_dicts
 from tasks.surfaces.base import ReducibleFit, ReferenceSurface, flat_points
 from tasks.surfaces.spline_basis import (
@@ -83,7 +83,6 @@ from tasks.surfaces.spline_basis import (
     _cell_at,
     _cell_basis,
     _contract,
-    _inline,
     _profile_at,
     _span_theta,
     _span_z,
@@ -554,7 +553,7 @@ def histogram_median(hist: np.ndarray, max_abs_m: float) -> float:
 # kernels
 
 
-@_inline
+@ngjit_inline
 def _robust_weight(e, inv_cs, code):  # pragma: no cover - compiled
     """Tukey (code 0) or Huber (code 1) weight of residual e; inv_cs = 1 / (tuning * scale)."""
     u = abs(e) * inv_cs

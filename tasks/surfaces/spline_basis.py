@@ -47,16 +47,11 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from numpy.polynomial import polynomial as P
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_inline
 from tasks.profile import Segment
-
-#: per-point helpers: inlined into the calling kernels at numba IR level (LLVM does not always
-#: inline them, which doubled the time of a pass)
-_inline = numba.njit(nogil=True, cache=True, inline="always")
 
 TWO_PI = 2.0 * math.pi
 #: points per block of the fused difference kernels (L1-resident buffers: the surfaces of a
@@ -262,7 +257,7 @@ def vector_from_control(grid: SplineGrid, ctrl: np.ndarray) -> np.ndarray:
 # robust.py and into the kernels below; as separate LLVM functions they cost twice the time
 
 
-@_inline
+@ngjit_inline
 def _span_theta(theta, n_u, inv_h):  # pragma: no cover - compiled
     """(span, local t) of an angle in radians, periodic."""
     u = theta * inv_h
@@ -274,7 +269,7 @@ def _span_theta(theta, n_u, inv_h):  # pragma: no cover - compiled
     return s, t
 
 
-@_inline
+@ngjit_inline
 def _span_z(z, z0, inv_h, n_v):  # pragma: no cover - compiled
     """(span, local t) of a height, span clamped to the end spans (t then outside [0, 1])."""
     v = (z - z0) * inv_h
@@ -288,7 +283,7 @@ def _span_z(z, z0, inv_h, n_v):  # pragma: no cover - compiled
     return s, v - s
 
 
-@_inline
+@ngjit_inline
 def _theta_basis(t):  # pragma: no cover - compiled
     """The four uniform cubic weights and their t-derivatives."""
     t2 = t * t
@@ -305,7 +300,7 @@ def _theta_basis(t):  # pragma: no cover - compiled
     return b0, b1, b2, b3, d0, d1, d2, d3
 
 
-@_inline
+@ngjit_inline
 def _surface_at(ctrl, cz, n_u, inv_hu, z0, inv_hv, n_v, theta, z):  # pragma: no cover
     """S, dS/dtheta, dS/dz of one surface at one point (NaN in, NaN out)."""
     if not (math.isfinite(theta) and math.isfinite(z)):
@@ -344,7 +339,7 @@ def _surface_at(ctrl, cz, n_u, inv_hu, z0, inv_hv, n_v, theta, z):  # pragma: no
     return val, dth * inv_hu, dz * inv_hv
 
 
-@_inline
+@ngjit_inline
 def _cell_basis(cz, n_u, su, tu, sv, tv):  # pragma: no cover - compiled
     """Value weights of a point in cell (su, sv): theta rows i0..i3 and the 8 weights."""
     t2 = tu * tu
@@ -371,7 +366,7 @@ def _cell_basis(cz, n_u, su, tu, sv, tv):  # pragma: no cover - compiled
     return i0, su, i2, i3, b0, b1, b2, b3, c0, c1, c2, c3
 
 
-@_inline
+@ngjit_inline
 def _contract(ctrl, i0, i1, i2, i3, sv, b0, b1, b2, b3, c0, c1, c2, c3):  # pragma: no cover
     """S at a point from its :func:`_cell_basis` weights."""
     r0 = c0 * ctrl[i0, sv] + c1 * ctrl[i0, sv + 1] + c2 * ctrl[i0, sv + 2] + c3 * ctrl[i0, sv + 3]
@@ -381,7 +376,7 @@ def _contract(ctrl, i0, i1, i2, i3, sv, b0, b1, b2, b3, c0, c1, c2, c3):  # prag
     return b0 * r0 + b1 * r1 + b2 * r2 + b3 * r3
 
 
-@_inline
+@ngjit_inline
 def _add_moments(m, v, su, sv, tu, tv, w, wy):  # pragma: no cover - compiled
     """Add one point's w t_u^p t_v^q (p, q <= 6) and w y t_u^p t_v^q (p, q <= 3) to its cell."""
     v2 = tv * tv
@@ -410,7 +405,7 @@ def _add_moments(m, v, su, sv, tu, tv, w, wy):  # pragma: no cover - compiled
         a *= tu
 
 
-@_inline
+@ngjit_inline
 def _cell_at(coef, n_u, inv_hu, z0, inv_hv, n_v, theta, z):  # pragma: no cover - compiled
     """S, dS/dtheta, dS/dz at one point from :func:`cell_coefficients` (NaN in, NaN out)."""
     if not (math.isfinite(theta) and math.isfinite(z)):
@@ -830,7 +825,7 @@ def profile_table(segments: Sequence[Segment],
     return tab
 
 
-@_inline
+@ngjit_inline
 def _profile_at(tab, z):  # pragma: no cover - compiled
     """R(z) and dR/dz of a profile table (``tasks.profile`` formulas, ``segment_index`` rows)."""
     k = 0

@@ -73,12 +73,11 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_inline
 from tasks.profile import Segment
 from tasks.surfaces.base import ReferenceSurface
 from tasks.surfaces.nominal import FittedSegment, fit_segment, select_segment_points
 from tasks.surfaces.revolution import segment_table, sincos
-from tasks.surfaces.spline_basis import _inline
 
 logger = logging.getLogger(__name__)
 
@@ -171,7 +170,7 @@ def _check_layout(n_strips: int, overlap: float) -> None:
 # kernels
 
 
-@_inline
+@ngjit_inline
 def _rho(tables, k, j, zi):  # pragma: no cover - compiled
     """rho and d rho / dz of strip k's segment j about its own axis at height zi."""
     kind = tables[k, j, 0]
@@ -191,7 +190,7 @@ def _rho(tables, k, j, zi):  # pragma: no cover - compiled
     return rho, drho
 
 
-@_inline
+@ngjit_inline
 def _ray(tables, k, j, c, s, zi):  # pragma: no cover - compiled
     """R, dR/dtheta, dR/dz of strip k's segment j at cos(theta) = c, sin(theta) = s, height zi."""
     rho, drho = _rho(tables, k, j, zi)
@@ -207,7 +206,7 @@ def _ray(tables, k, j, c, s, zi):  # pragma: no cover - compiled
     return r, -q * r / sq, rho * drho / sq
 
 
-@_inline
+@ngjit_inline
 def _ray_difference(tables, k, j, c, s, zi, ri):  # pragma: no cover - compiled
     """Normal difference of (theta, zi, ri) to strip k's segment j: (r - R) / N with
     N = sqrt(1 + (R_theta / R)^2 + R_z^2) = rho sqrt(1 + rho'^2) / S (``revolution``)."""
@@ -222,7 +221,7 @@ def _ray_difference(tables, k, j, c, s, zi, ri):  # pragma: no cover - compiled
     return (ri - (a * c + b * s + sq)) * sq / (rho * np.sqrt(1.0 + drho * drho))
 
 
-@_inline
+@ngjit_inline
 def _locate(th, zi, tables, overlap):  # pragma: no cover - compiled
     """Segment row j, strips a and b, weight of b and its theta derivative at (th, zi)."""
     n_strips = tables.shape[0]

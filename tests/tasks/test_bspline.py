@@ -30,6 +30,7 @@ from tests.tasks.walls import (
     PAPER_R,
     TWO_PI,
     check_empty_band,
+    fused_against_base_difference,
     paper_points,
     patch_errors,
 )
@@ -374,7 +375,6 @@ def test_fused_difference_is_the_base_formula(n):
     """``BSplineSurface.difference`` (fused, in blocks of 256 points) against the interface's
     formula from ``evaluate``, over three regions with their own control points, heights past
     the ends, NaN inputs."""
-    from tasks.surfaces.base import ReferenceSurface
     from tasks.surfaces.bspline import BSplineRegion
 
     rng = np.random.default_rng(n)
@@ -386,12 +386,7 @@ def test_fused_difference_is_the_base_formula(n):
     surface = BSplineSurface(regions)
     theta, z, r = _difference_points(rng, n, -1.0, 11.0,
                                      lambda t, zz: surface.evaluate(t, zz)[0])
-    got = surface.difference(theta, z, r)
-    want = ReferenceSurface.difference(surface, theta, z, r)
-    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
-    assert surface.difference(np.linspace(0, 1, 3)[:, None], np.array([1.0, 9.0]), 6.0).shape \
-        == (3, 2)
+    fused_against_base_difference(surface, theta, z, r, atol=1e-15)
 
 
 @pytest.mark.parametrize(("n", "kd"), [(1, 0), (7, 6), (13, 5), (101, 31)])

@@ -21,6 +21,7 @@ from tasks.surfaces.revolution import (
     offset_revolution_radius,
     segment_table,
 )
+from tests.tasks.walls import fused_against_base_difference
 
 TWO_PI = 2.0 * np.pi
 
@@ -465,8 +466,6 @@ def test_fused_difference_is_the_base_formula():
     """``NominalSurface.difference`` (one fused kernel) against the interface's formula from
     ``evaluate``: every segment kind, heights past the profile, angles outside [0, 2 pi), NaN
     inputs and rays that miss; 1003 points (no block size divides it)."""
-    from tasks.surfaces.base import ReferenceSurface
-
     rng = np.random.default_rng(11)
     surface = NominalSurface([FittedSegment(s, o, 0.0, 1, True) for s, o in zip(FURNACE, OFFSETS,
                                                                                   strict=True)])
@@ -477,15 +476,9 @@ def test_fused_difference_is_the_base_formula():
     theta[::97] = np.nan
     z[5::101] = np.nan
     r[7::89] = np.nan
-    got = surface.difference(theta, z, r)
-    want = ReferenceSurface.difference(surface, theta, z, r)
-    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    got = fused_against_base_difference(surface, theta, z, r, atol=1e-14)
     assert np.isnan(got).sum() > 25
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
     # a ray that misses (the map axis outside the offset surface) is NaN, as evaluate's
     miss = NominalSurface([FittedSegment(Segment("cylinder", 0.0, 1.0, {"radius": 1.0}),
                                          (0.0, 2.0), 0.0, 1, True)])
     assert np.isnan(miss.difference(np.array([0.0]), np.array([0.5]), np.array([1.0])))[0]
-    # broadcasting keeps the shape
-    assert surface.difference(np.linspace(0, 1, 3)[:, None], np.array([1.0, 9.0]), 6.0).shape \
-        == (3, 2)

@@ -28,6 +28,7 @@ from tests.tasks.walls import (
     PAPER_R,
     TWO_PI,
     check_empty_band,
+    fused_against_base_difference,
     paper_points,
     patch_errors,
 )
@@ -366,7 +367,6 @@ def test_nan_points_are_skipped():
 def test_fused_difference_is_the_base_formula(n):
     """``RobustSurface.difference`` (fused, in blocks of 256 points) against the interface's
     formula from ``evaluate``: the kinked profile plus a random correction, NaN inputs."""
-    from tasks.surfaces.base import ReferenceSurface
     from tasks.surfaces.spline_basis import SplineGrid
 
     rng = np.random.default_rng(n)
@@ -378,12 +378,7 @@ def test_fused_difference_is_the_base_formula(n):
     theta[::97] = np.nan
     z[5::101] = np.nan
     r[7::89] = np.nan
-    got = surface.difference(theta, z, r)
-    want = ReferenceSurface.difference(surface, theta, z, r)
-    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
-    assert surface.difference(np.linspace(0, 1, 3)[:, None], np.array([1.0, 9.0]), 6.0).shape \
-        == (3, 2)
+    fused_against_base_difference(surface, theta, z, r, atol=1e-15)
 
 
 def test_evaluate_is_the_profile_plus_the_spline():

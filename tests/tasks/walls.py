@@ -60,3 +60,18 @@ def check_empty_band(surface_cls, seed: int) -> None:
     assert np.all(np.isfinite(rg))
     assert np.abs(rg - smooth_wall(tg, zg, 0.1)).max() < 0.015
     assert np.abs(d_z).max() < 1.2 * 0.1 * TWO_PI / 6.6
+
+
+def fused_against_base_difference(surface, theta, z, r, atol):  # noqa: ANN001
+    """A surface's fused ``difference`` against the interface's formula from ``evaluate``
+    (``ReferenceSurface.difference``): the same NaNs and the same values; returns the fused
+    result. Broadcasting keeps the shape."""
+    from tasks.surfaces.base import ReferenceSurface
+
+    got = surface.difference(theta, z, r)
+    want = ReferenceSurface.difference(surface, theta, z, r)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=atol)
+    assert surface.difference(np.linspace(0, 1, 3)[:, None], np.array([1.0, 9.0]), 6.0).shape \
+        == (3, 2)
+    return got

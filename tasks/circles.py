@@ -401,31 +401,40 @@ _SECTOR_POINTS = 8192
 def _sector_refine(x, y, cx, cy, r, window, outer, scratch):  # pragma: no cover - compiled
     """One sector-median refinement of a circle (module docstring, step 3)."""
     n = x.shape[0]
+    # one pass takes each point's radius, sector and unit direction once (the trigonometry
+    # was most of the circle fits' time); a second groups the window's points by sector
     sec = np.full(n, -1, dtype=np.int64)
+    dist = np.empty(n)
+    ux = np.empty(n)
+    uy = np.empty(n)
     counts = np.zeros(_SECTORS, dtype=np.int64)
     width = 2.0 * np.pi / _SECTORS
     for j in range(n):
         dx = x[j] - cx
         dy = y[j] - cy
         d = np.sqrt(dx * dx + dy * dy)
-        if abs(d - r) <= window:
+        if abs(d - r) <= window and d > 0.0:
             a = np.arctan2(dy, dx) + np.pi
             k = min(int(a / width), _SECTORS - 1)
             sec[j] = k
             counts[k] += 1
+            dist[j] = d
+            ux[j] = dx / d
+            uy[j] = dy / d
     starts = np.zeros(_SECTORS + 1, dtype=np.int64)
     for k in range(_SECTORS):
         starts[k + 1] = starts[k] + counts[k]
     fill = starts[:-1].copy()
-    ang = np.empty(n)
+    gx = np.empty(n)
+    gy = np.empty(n)
     for j in range(n):
         k = sec[j]
         if k >= 0:
-            dx = x[j] - cx
-            dy = y[j] - cy
-            scratch[fill[k]] = np.sqrt(dx * dx + dy * dy)
-            ang[fill[k]] = np.arctan2(dy, dx)
-            fill[k] += 1
+            q = fill[k]
+            scratch[q] = dist[j]
+            gx[q] = ux[j]
+            gy[q] = uy[j]
+            fill[k] = q + 1
     px = np.empty(_SECTORS)
     py = np.empty(_SECTORS)
     m = 0
@@ -454,18 +463,19 @@ def _sector_refine(x, y, cx, cy, r, window, outer, scratch):  # pragma: no cover
         for j in range(a, b):
             if r_lo <= scratch[j] <= r_hi:
                 scratch[a + nk] = scratch[j]
-                ang[a + nk] = ang[j]
+                gx[a + nk] = gx[j]
+                gy[a + nk] = gy[j]
                 nk += 1
         b = a + nk
         if nk < 3:
             continue
         rm = np.median(scratch[a:b])
-        # mean angle on the circle
+        # mean angle on the circle: the direction of the summed unit vectors
         sa = 0.0
         ca = 0.0
         for j in range(a, b):
-            sa += np.sin(ang[j])
-            ca += np.cos(ang[j])
+            sa += gy[j]
+            ca += gx[j]
         phi = np.arctan2(sa, ca)
         px[m] = cx + rm * np.cos(phi)
         py[m] = cy + rm * np.sin(phi)

@@ -22,6 +22,13 @@ log = logging.getLogger(__name__)
 
 LOCAL_SCHEDULERS = ("sync", "threads")
 
+#: the environment of a local cluster's workers: one single-threaded worker a core, so neither
+#: numba (the nanny does not limit it) nor Zarr's codec pool (six threads by default) may start
+#: more threads. Zarr's pool let each worker take up to 1.45 cores: two workers oversubscribed
+#: the two cores, and the 20 M point run on 2 workers took 9.3 s against 9.0 s with one codec
+#: thread (1 worker: 14.2 s and 14.4 s).
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1"}
+
 
 def _numba_single_thread() -> None:
     os.environ["NUMBA_NUM_THREADS"] = "1"
@@ -82,7 +89,7 @@ class Runner:
             n = self.workers or os.cpu_count() or 1
             self.cluster = LocalCluster(
                 n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                env={"NUMBA_NUM_THREADS": "1"}, silence_logs=logging.ERROR,
+                env=dict(WORKER_ENV), silence_logs=logging.ERROR,
             )
             self.client = Client(self.cluster)
         self._stack.callback(self._close)

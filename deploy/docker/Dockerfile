@@ -4,7 +4,8 @@ FROM python:3.11.7-slim-bookworm
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     NUMBA_CACHE_DIR=/home/furnace/.cache/numba \
-    NUMBA_NUM_THREADS=1
+    NUMBA_NUM_THREADS=1 \
+    ZARR_THREADING__MAX_WORKERS=1
 
 RUN groupadd --gid 10001 furnace && useradd --uid 10001 --gid furnace --create-home furnace
 

@@ -42,6 +42,8 @@ spec:
               env:
                 - name: NUMBA_NUM_THREADS
                   value: "1"
+                - name: ZARR_THREADING__MAX_WORKERS
+                  value: "1"
               envFrom:
                 - secretRef:
                     name: furnace-s3

@@ -33,7 +33,7 @@ def main() -> int:
         processes=1,
         memory="4GiB",
         walltime=args.walltime,
-        job_script_prologue=["export NUMBA_NUM_THREADS=1"],
+        job_script_prologue=["export NUMBA_NUM_THREADS=1", "export ZARR_THREADING__MAX_WORKERS=1"],
         worker_extra_args=["--lifetime", "110m", "--lifetime-stagger", "5m",
                            "--lifetime-restart"],
     )

@@ -35,12 +35,13 @@ from tasks._jit import ngjit
 from tasks.frame import AxisFrame
 
 __all__ = [
-    "BandBins",
+    "BandOrder",
     "MapGrid",
-    "bin_by_band",
+    "band_order",
     "chunk_ids",
     "cylindrical_finite",
     "group_by_chunk",
+    "kept_differences",
     "merge_min_abs",
     "pixel_from_spacing",
     "pixel_indices",
@@ -576,10 +577,11 @@ def group_by_chunk(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
 # --------------------------------------------------------------------------- the raster pass
 # One point tile of the second pass: its finite points to the map frame (``cylindrical_finite``),
-# their differences (the reference surface's), then ``bin_by_band``: each kept point's pixel,
-# computed once in float64, as a flat index into its band's block, grouped by band; a band task
-# scatters them with ``rasterize_pixels_min_abs``. Equivalent to ``rasterize_min_abs`` on the
-# float64 coordinates, band by band.
+# then ``band_order``: each point's pixel, computed once in float64, as a flat index into its
+# band's block, grouped by band; then per reference method its differences in that order with
+# the ones past the threshold as NaN (``kept_differences``). A band task scatters them with
+# ``rasterize_pixels_min_abs``. Equivalent to ``rasterize_min_abs`` on the float64 coordinates,
+# band by band.
 
 
 @ngjit
@@ -638,19 +640,14 @@ def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray) -> tuple[np.ndarray, n
 
 
 @ngjit
-def _bin_by_band(theta, z, diff, n_theta, n_z, z_min_m, rows_per_m, cols_per_rad, band_cols,
-                 threshold_m, band, pix, counts):  # pragma: no cover - compiled
-    """band[i], pix[i] of every point (-1 when not kept); counts per band."""
+def _band_order(theta, z, n_theta, n_z, z_min_m, rows_per_m, cols_per_rad, band_cols,
+                band, pix, counts):  # pragma: no cover - compiled
+    """band[i], pix[i] of every point (band -1 when off the map); counts per band."""
     n_bands = counts.shape[0]
     for i in range(theta.shape[0]):
-        d = diff[i]
-        band[i] = -1
-        # the float32 that is stored must pass too (a float64 just under the threshold can
-        # round up)
-        if not ((abs(d) <= threshold_m) & (abs(np.float64(np.float32(d))) <= threshold_m)):
-            continue
         r, c = _pixel_of(theta[i], z[i], n_theta, n_z, z_min_m, rows_per_m, cols_per_rad)
         if r < 0:
+            band[i] = -1
             continue
         b = c // band_cols
         c0 = b * band_cols
@@ -665,107 +662,154 @@ def _bin_by_band(theta, z, diff, n_theta, n_z, z_min_m, rows_per_m, cols_per_rad
 
 
 @ngjit
-def _scatter_bins(band, pix, diff, starts, out_pix, out_diff):  # pragma: no cover - compiled
+def _scatter_order(band, pix, starts, out_index, out_pix):  # pragma: no cover - compiled
     pos = starts.copy()
     for i in range(band.shape[0]):
         b = band[i]
         if b < 0:
             continue
         k = pos[b]
+        out_index[k] = i
         out_pix[k] = pix[i]
-        out_diff[k] = np.float32(diff[i])
         pos[b] = k + 1
 
 
+@ngjit
+def _kept_differences(diff, index, threshold_m, out):  # pragma: no cover - compiled
+    """out[k] = float32(diff[index[k]]), NaN past the threshold; returns the finite count."""
+    n = 0
+    for k in range(index.shape[0]):
+        d = diff[index[k]]
+        # the float32 that is stored must pass too (a float64 just under the threshold can
+        # round up); NaN fails both
+        if (abs(d) <= threshold_m) & (abs(np.float64(np.float32(d))) <= threshold_m):
+            out[k] = np.float32(d)
+            n += 1
+        else:
+            out[k] = np.nan
+    return n
+
+
 @dataclass(frozen=True, slots=True)
-class BandBins:
-    """Kept points of one tile grouped by map band (see ``bin_by_band``).
+class BandOrder:
+    """The on-map points of one tile grouped by map band (see ``band_order``).
 
     Attributes
     ----------
     pixel : ndarray
         int32 flat index ``row * width + (col - band * band_cols)`` into the point's band block
         (``n_z`` x ``width``, width = ``band_cols`` except for the last band).
-    diff_m : ndarray
-        float32 signed differences, metres.
+    index : ndarray
+        int64 position of each of these points in the input arrays.
     counts : ndarray
         int64 points per band; band b's points are rows ``counts[:b].sum()`` on, in input order.
     """
 
     pixel: np.ndarray
-    diff_m: np.ndarray
+    index: np.ndarray
     counts: np.ndarray
 
 
-def bin_by_band(theta_rad: np.ndarray, z_m: np.ndarray, diff_m: np.ndarray, *, grid: MapGrid,
-                band_cols: int, threshold_m: float) -> BandBins:
-    """Pixel of every point past the threshold test, grouped by band of ``band_cols`` columns.
+def band_order(theta_rad: np.ndarray, z_m: np.ndarray, *, grid: MapGrid,
+               band_cols: int) -> BandOrder:
+    """The pixel of every point on the map, grouped by band of ``band_cols`` columns.
 
-    A point is kept when it is on the map and ``|diff| <= threshold_m`` holds for its float64 and
-    its float32 value (NaN fails). Its pixel is the module docstring's formula in float64.
+    It depends on the points alone, so one order serves every reference method: each method's
+    differences are then put in it by ``kept_differences``. The pixel is the module
+    docstring's formula in float64.
 
     Parameters
     ----------
-    theta_rad, z_m, diff_m : ndarray
-        1-D float64 (or float32) arrays of equal length: radians, metres, metres.
+    theta_rad, z_m : ndarray
+        1-D float64 (or float32) arrays of equal length: radians, metres.
     grid : MapGrid
     band_cols : int
         Columns per band (the last band may be narrower).
-    threshold_m : float
-        Largest |difference| kept, metres (>= 0).
 
     Returns
     -------
-    BandBins
+    BandOrder
     """
     theta, z = _coords(theta_rad, z_m)
-    diff = _as_coord(diff_m, "diff_m")
-    if diff.shape != theta.shape:
-        raise ValueError(f"diff_m {diff.shape} and theta_rad {theta.shape} differ in length")
     band_cols = int(band_cols)
     if band_cols < 1:
         raise ValueError(f"band_cols must be >= 1, got {band_cols}")
     if grid.n_z * band_cols >= 2**31:
         raise ValueError(f"a band of {grid.n_z} x {band_cols} pixels overflows int32 indices")
-    if not threshold_m >= 0:
-        raise ValueError(f"threshold_m must be >= 0, got {threshold_m!r}")
     n_bands = -(-grid.n_theta // band_cols)
     n = theta.shape[0]
     band = np.empty(n, dtype=np.int32)
     pix = np.empty(n, dtype=np.int32)
     counts = np.zeros(n_bands, dtype=np.int64)
-    starts = _bin_by_band(theta, z, diff, *_grid_args(grid), band_cols, float(threshold_m),
-                          band, pix, counts)
+    starts = _band_order(theta, z, *_grid_args(grid), band_cols, band, pix, counts)
     total = int(counts.sum())
+    out_index = np.empty(total, dtype=np.int64)
     out_pix = np.empty(total, dtype=np.int32)
-    out_diff = np.empty(total, dtype=np.float32)
-    _scatter_bins(band, pix, diff, starts, out_pix, out_diff)
-    return BandBins(out_pix, out_diff, counts)
+    _scatter_order(band, pix, starts, out_index, out_pix)
+    return BandOrder(out_pix, out_index, counts)
+
+
+def kept_differences(diff_m: np.ndarray, order: BandOrder, *,
+                     threshold_m: float) -> tuple[np.ndarray, int]:
+    """One method's differences in a ``band_order``, as float32, NaN where not kept.
+
+    A point is kept when ``|diff| <= threshold_m`` holds for its float64 and its float32 value
+    (NaN fails); a NaN never changes a pixel in ``rasterize_pixels_min_abs``.
+
+    Parameters
+    ----------
+    diff_m : ndarray
+        1-D float64 (or float32) differences of the points ``band_order`` was given, metres.
+    order : BandOrder
+    threshold_m : float
+        Largest |difference| kept, metres (>= 0).
+
+    Returns
+    -------
+    (ndarray, int)
+        float32 differences aligned with ``order.pixel``, and how many are kept.
+    """
+    diff = _as_coord(diff_m, "diff_m")
+    if not threshold_m >= 0:
+        raise ValueError(f"threshold_m must be >= 0, got {threshold_m!r}")
+    index = order.index
+    if index.size and int(index.max()) >= diff.shape[0]:
+        raise ValueError(f"diff_m has {diff.shape[0]} values, the order indexes more")
+    out = np.empty(index.shape[0], dtype=np.float32)
+    kept = int(_kept_differences(diff, index, float(threshold_m), out))
+    return out, kept
 
 
 @ngjit
 def _rasterize_pixels(pixel, diff, out):  # pragma: no cover - compiled
-    # the keep rule of _rasterize_min_abs: min (|d|, d), -0.0 stored as +0.0
+    # the keep rule of _rasterize_min_abs: min (|d|, d), -0.0 stored as +0.0; a NaN
+    # difference (not kept) never replaces a value
     zero = np.float32(0.0)
+    n = 0
     for i in range(pixel.shape[0]):
         k = pixel[i]
         v = diff[i] + zero
+        if v != v:
+            continue
+        n += 1
         cur = out[k]
         av = abs(v)
         ac = abs(cur)
         take = (av < ac) | (cur != cur) | ((av == ac) & (v < cur))
         out[k] = v if take else cur
+    return n
 
 
 def rasterize_pixels_min_abs(pixel: np.ndarray, diff_m: np.ndarray, out: np.ndarray) -> int:
-    """Scatter points binned by ``bin_by_band`` into their band block, keeping min |diff|.
+    """Scatter points in a ``band_order`` into their band block, keeping min |diff|.
 
     Parameters
     ----------
     pixel : ndarray
-        int32 flat indices into ``out`` (from ``BandBins.pixel``).
+        int32 flat indices into ``out`` (from ``BandOrder.pixel``).
     diff_m : ndarray
-        float32 differences, metres, one per pixel index.
+        float32 differences, metres, one per pixel index (from ``kept_differences``; NaN:
+        not kept, skipped).
     out : ndarray
         The band's 2-D float32 block, C-contiguous and writable, NaN where still empty; updated
         in place (the same order-independent rule as ``rasterize_min_abs``).
@@ -773,7 +817,7 @@ def rasterize_pixels_min_abs(pixel: np.ndarray, diff_m: np.ndarray, out: np.ndar
     Returns
     -------
     int
-        Points scattered.
+        Points scattered (the finite differences).
     """
     pixel = np.asarray(pixel)
     diff = np.asarray(diff_m)
@@ -785,5 +829,4 @@ def rasterize_pixels_min_abs(pixel: np.ndarray, diff_m: np.ndarray, out: np.ndar
     flat = out.reshape(-1)
     if pixel.size and (int(pixel.min()) < 0 or int(pixel.max()) >= flat.size):
         raise ValueError(f"pixel indices outside the block of {flat.size} pixels")
-    _rasterize_pixels(pixel, diff, flat)
-    return int(pixel.size)
+    return int(_rasterize_pixels(pixel, diff, flat))

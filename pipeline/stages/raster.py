@@ -1,14 +1,15 @@
 """The raster stage: the second pass over ``points/`` into the chunked difference-map pyramid.
 
 1. *bin*: one task per point tile (a Zarr chunk of ``points/<k>``) reads its points once, takes
-   them to the map frame, measures each one's difference to every method's reference surface,
-   drops those past the threshold, and stages per method each kept point's pixel (a flat index
-   into its *band*, a full-height strip of whole chunks around theta, computed once in float64)
-   and its float32 difference, grouped by band (``tasks.raster.bin_by_band``); the driver creates
-   the map arrays while these run;
-2. *band*: one task per band gathers that band's points from every staged tile, keeps the
-   difference of smallest magnitude per pixel, and writes the band's chunks of level 0 and of
-   every pyramid level at which the band still covers whole chunks;
+   them to the map frame and stages each point's pixel (a flat index into its *band*, a
+   full-height strip of whole chunks around theta, computed once in float64), grouped by band
+   (``tasks.raster.band_order``), and beside it, per method, the float32 difference to that
+   method's reference surface, NaN past the threshold (``tasks.raster.kept_differences``): the
+   pixels are shared by all methods; the driver creates the map arrays while these run;
+2. *band*: one task per band gathers that band's points from every staged tile, once for all
+   methods, keeps each method's difference of smallest magnitude per pixel, and writes the
+   band's chunks of level 0 and of every pyramid level at which the band still covers whole
+   chunks, for every method;
 3. *pyramid*: one task per method writes the remaining (small) levels from the last band level
    and the quicklook. Level 0 is complete before they start, so ``start_raster`` returns them
    running and the job starts the regions stage beside them.
@@ -35,8 +36,9 @@ from tasks.profile import profile_radius, segments_from_dicts
 from tasks.pyramid import downsample2, pyramid_shapes
 from tasks.raster import (
     MapGrid,
-    bin_by_band,
+    band_order,
     cylindrical_finite,
+    kept_differences,
     pixel_from_spacing,
     plan_grid,
     rasterize_pixels_min_abs,
@@ -89,8 +91,8 @@ def plan_raster(cfg: JobConfig, store: FurnaceStore, n_workers: int,
     band = 8
     while band > 1 and math.ceil(n_chunk_cols / band) < 2 * n_workers:
         band //= 2
-    # a band's height x width float32 must stay well under a worker's memory
-    while band > 1 and grid.n_z * chunk * band * 4 > 400e6:
+    # a band's height x width float32 per method must stay well under a worker's memory
+    while band > 1 and grid.n_z * chunk * band * 4 * len(cfg.methods) > 400e6:
         band //= 2
     if band_chunks is not None:
         band = int(band_chunks)
@@ -105,47 +107,63 @@ class BinJob:
     c0: int
     c1: int
 
-    def key(self, method: str) -> str:
-        return f"raster-{method}/s{self.k}-t{self.tile}"
+    @property
+    def key(self) -> str:
+        return f"raster/s{self.k}-t{self.tile}"
+
+    @property
+    def mark(self) -> str:
+        return f"tile-s{self.k}-t{self.tile}"
+
+
+def _diff_name(method: str) -> str:
+    return f"diff-{method}"
 
 
 def bin_tile(job: BinJob, store_url: str, references: dict[str, dict[str, Any]],
-             axis: dict[str, Any], plan: RasterPlan, threshold_m: float) -> dict[str, list[int]]:
-    """Measure one point tile against every method's reference (the points are read and taken
-    to the map frame once) and stage each method's kept points by band, as their pixel in the
-    band's block and their difference; returns band counts."""
+             axis: dict[str, Any], plan: RasterPlan, threshold_m: float) -> dict[str, Any]:
+    """Stage one point tile by band: its points' pixels (read and taken to the map frame once)
+    and each method's differences; returns the band counts and each method's kept points."""
     store = FurnaceStore.open(store_url, mode="r+")
     xyz = store.read_xyz(job.k, job.c0, job.c1)
     theta, z, r = cylindrical_finite(AxisFrame.from_dict(axis), xyz)
     del xyz
-    out: dict[str, list[int]] = {}
+    order = band_order(theta, z, grid=plan.grid, band_cols=plan.band_cols)
+    arrays: dict[str, np.ndarray] = {"pixel": order.pixel}
+    kept: dict[str, int] = {}
     for method, params in references.items():
         diff = surface_class(method).from_params(params).difference(theta, z, r)
-        bins = bin_by_band(theta, z, diff, grid=plan.grid, band_cols=plan.band_cols,
-                           threshold_m=threshold_m)
-        store.write_staged(job.key(method), {"pixel": bins.pixel, "diff": bins.diff_m},
-                           bins.counts)
-        out[method] = bins.counts.tolist()
-    store.mark_task_done(STAGE, f"bin-s{job.k}-t{job.tile}", out)
+        arrays[_diff_name(method)], kept[method] = kept_differences(diff, order,
+                                                                    threshold_m=threshold_m)
+        del diff
+    store.write_staged(job.key, arrays, order.counts)
+    out = {"counts": order.counts.tolist(), "kept": kept}
+    store.mark_task_done(STAGE, job.mark, out)
     return out
 
 
-def band_task(b: int, store_url: str, method: str, plan: RasterPlan, keys: list[str],
-              starts: list[int], counts: list[int]) -> int:
-    """Rasterise band ``b`` from the staged tiles and write its chunks of levels 0..band_levels."""
+def band_task(b: int, store_url: str, methods: list[str], plan: RasterPlan, keys: list[str],
+              starts: list[int], counts: list[int]) -> dict[str, int]:
+    """Rasterise band ``b`` of every method from the staged tiles (each tile's pixels read once)
+    and write its chunks of levels 0..band_levels; returns the points stored per method."""
     store = FurnaceStore.open(store_url, mode="r+")
     col0 = b * plan.band_cols
     width = min(plan.band_cols, plan.grid.n_theta - col0)
-    block = np.full((plan.grid.n_z, width), np.nan, dtype=np.float32)
-    stored = 0
+    blocks = {m: np.full((plan.grid.n_z, width), np.nan, dtype=np.float32) for m in methods}
+    stored = dict.fromkeys(methods, 0)
+    names = ["pixel", *(_diff_name(m) for m in methods)]
     for key, start, n in zip(keys, starts, counts, strict=True):
-        pts = store.read_staged(key, ["pixel", "diff"], start, start + n)
-        stored += rasterize_pixels_min_abs(pts["pixel"], pts["diff"], block)
-    maps.write_block(store, method, 0, 0, col0, block)
-    for level in range(1, plan.band_levels + 1):
-        block = downsample2(block)
-        maps.write_block(store, method, level, 0, col0 >> level, block)
-    store.mark_task_done(STAGE, f"{method}-band-{b}", stored)
+        pts = store.read_staged(key, names, start, start + n)
+        for m in methods:
+            stored[m] += rasterize_pixels_min_abs(pts["pixel"], pts[_diff_name(m)], blocks[m])
+        del pts
+    for m in methods:
+        block = blocks.pop(m)
+        maps.write_block(store, m, 0, 0, col0, block)
+        for level in range(1, plan.band_levels + 1):
+            block = downsample2(block)
+            maps.write_block(store, m, level, 0, col0 >> level, block)
+    store.mark_task_done(STAGE, f"band-{b}", stored)
     return stored
 
 
@@ -212,7 +230,7 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
     references = {m: store.read_reference(m) for m in cfg.methods}
     # one pass over the points for every method; the maps are created while it runs (the
     # bin tasks only stage)
-    todo = [j for j in jobs if f"bin-s{j.k}-t{j.tile}" not in done]
+    todo = [j for j in jobs if j.mark not in done]
     bins = runner.submit("bin", bin_tile, todo, store.url, references, axis, plan,
                          cfg.raster.threshold_m)
     try:
@@ -230,27 +248,24 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
         raise
     per_tile = []
     for j in jobs:
-        mark = done.get(f"bin-s{j.k}-t{j.tile}")
+        mark = done.get(j.mark)
         per_tile.append(next(fresh) if mark is None else mark)
+    counts = np.array([t["counts"] for t in per_tile], dtype=np.int64).reshape(len(jobs), -1)
+    starts = np.cumsum(counts, axis=1) - counts
     items = []
-    for method in cfg.methods:
-        counts = np.array([t[method] for t in per_tile], dtype=np.int64).reshape(len(jobs), -1)
-        starts = np.cumsum(counts, axis=1) - counts
-        for b in range(plan.n_bands):
-            if f"{method}-band-{b}" in done:
-                continue
-            has = np.flatnonzero(counts[:, b] > 0)
-            items.append((method, b, [jobs[t].key(method) for t in has],
-                          [int(starts[t, b]) for t in has], [int(counts[t, b]) for t in has]))
-    stored = runner.map("map", _band_item, items, store.url, plan)
+    for b in range(plan.n_bands):
+        if f"band-{b}" in done:
+            continue
+        has = np.flatnonzero(counts[:, b] > 0)
+        items.append((b, [jobs[t].key for t in has], [int(starts[t, b]) for t in has],
+                      [int(counts[t, b]) for t in has]))
+    stored = runner.map("map", _band_item, items, store.url, list(cfg.methods), plan)
     mapped = dict.fromkeys(cfg.methods, 0)
-    for (method, *_rest), n in zip(items, stored, strict=True):
-        mapped[method] += int(n)
-    for k, v in done.items():
-        if "-band-" in k:
-            mapped[k.split("-band-")[0]] += int(v)
+    for per_method in [*stored, *(v for k, v in done.items() if k.startswith("band-"))]:
+        for method, n in per_method.items():
+            mapped[method] += int(n)
+    store.remove_staging("raster")
     for method in cfg.methods:
-        store.remove_staging(f"raster-{method}")
         info[f"points_mapped_{method}"] = mapped[method]
     tail = runner.submit("pyramid", finish_map, list(cfg.methods), store.url, plan)
     return info, tail
@@ -263,7 +278,7 @@ def run_raster(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str,
     return info
 
 
-def _band_item(item: tuple[str, int, list[str], list[int], list[int]], store_url: str,
-               plan: RasterPlan) -> int:
-    method, b, keys, starts, ns = item
-    return band_task(b, store_url, method, plan, keys, starts, ns)
+def _band_item(item: tuple[int, list[str], list[int], list[int]], store_url: str,
+               methods: list[str], plan: RasterPlan) -> dict[str, int]:
+    b, keys, starts, ns = item
+    return band_task(b, store_url, methods, plan, keys, starts, ns)

@@ -10,10 +10,11 @@ import pytest
 from tasks.frame import AxisFrame
 from tasks.raster import (
     MapGrid,
-    bin_by_band,
+    band_order,
     chunk_ids,
     cylindrical_finite,
     group_by_chunk,
+    kept_differences,
     merge_min_abs,
     pixel_from_spacing,
     pixel_indices,
@@ -395,8 +396,15 @@ def naive_bins(theta, z, diff, grid, band_cols, threshold):
     return out
 
 
+def banded(theta, z, diff, band_cols, threshold=0.3):
+    """``band_order`` then ``kept_differences``: (order, float32 diffs with NaN, kept count)."""
+    order = band_order(theta, z, grid=GRID, band_cols=band_cols)
+    d, kept = kept_differences(diff, order, threshold_m=threshold)
+    return order, d, kept
+
+
 @pytest.mark.parametrize("band_cols", [1, 5, 16, 37, 100])
-def test_bin_by_band_matches_naive(band_cols):
+def test_band_order_and_kept_differences_match_naive(band_cols):
     rng = np.random.default_rng(band_cols)
     theta, z, diff = random_points(rng, 4000, GRID)
     theta[::53] += 2 * np.pi   # wrapped back onto the map
@@ -405,16 +413,26 @@ def test_bin_by_band_matches_naive(band_cols):
     # at the threshold in float64, over it once stored as float32: not kept
     assert np.float64(np.float32(0.3)) > 0.3
     diff[2::71] = 0.3
-    bins = bin_by_band(theta, z, diff, grid=GRID, band_cols=band_cols, threshold_m=0.3)
-    want = naive_bins(theta, z, diff, GRID, band_cols, 0.3)
+    order, d, kept = banded(theta, z, diff, band_cols)
+    # every point on the map, whatever its difference
+    on_map = naive_bins(theta, z, np.zeros_like(diff), GRID, band_cols, 1.0)
     n_bands = -(-GRID.n_theta // band_cols)
-    assert bins.counts.tolist() == [sum(1 for b, _, _ in want if b == k) for k in range(n_bands)]
-    got = list(zip(np.repeat(np.arange(n_bands), bins.counts).tolist(), bins.pixel.tolist(),
-                   bins.diff_m.tolist(), strict=True))
+    assert order.counts.tolist() == [sum(1 for b, _, _ in on_map if b == k)
+                                     for k in range(n_bands)]
+    bands = np.repeat(np.arange(n_bands), order.counts)
     # grouped by band, input order within a band
-    expect = sorted(want, key=lambda x: x[0])
-    assert got == [(b, p, float(d)) for b, p, d in expect]
-    assert bins.pixel.dtype == np.int32 and bins.diff_m.dtype == np.float32
+    assert list(zip(bands.tolist(), order.pixel.tolist(), strict=True)) == [
+        (b, p) for b, p, _ in sorted(on_map, key=lambda x: x[0])]
+    assert np.all(np.diff(order.index)[np.diff(bands) == 0] > 0)
+    # the kept ones are exactly the naive kept points, NaN in place of the others
+    want = naive_bins(theta, z, diff, GRID, band_cols, 0.3)
+    ok = np.isfinite(d)
+    assert kept == ok.sum() == len(want)
+    assert list(zip(bands[ok].tolist(), order.pixel[ok].tolist(), d[ok].tolist(),
+                    strict=True)) == [(b, p, float(x)) for b, p, x in
+                                      sorted(want, key=lambda x: x[0])]
+    np.testing.assert_array_equal(d[ok], diff[order.index[ok]].astype(np.float32))
+    assert order.pixel.dtype == np.int32 and d.dtype == np.float32
 
 
 def test_banded_pixels_rasterise_like_rasterize_min_abs():
@@ -428,34 +446,45 @@ def test_banded_pixels_rasterise_like_rasterize_min_abs():
     n_whole = rasterize_min_abs(theta, z, diff.astype(np.float32), whole, grid=GRID, row0=0,
                                 col0=0, threshold_m=0.3)
     for band_cols in (6, 37):
-        bins = bin_by_band(theta, z, diff, grid=GRID, band_cols=band_cols, threshold_m=0.3)
-        start = np.concatenate([[0], np.cumsum(bins.counts)])
+        order, d, kept = banded(theta, z, diff, band_cols)
+        start = np.concatenate([[0], np.cumsum(order.counts)])
         parts, stored = [], 0
-        for b in range(bins.counts.size):
+        for b in range(order.counts.size):
             c0 = b * band_cols
             block = np.full((GRID.n_z, min(band_cols, GRID.n_theta - c0)), np.nan, np.float32)
             sel = slice(start[b], start[b + 1])
             # in two halves, as from two staged tiles
             half = (start[b] + start[b + 1]) // 2
-            stored += rasterize_pixels_min_abs(bins.pixel[start[b]:half],
-                                               bins.diff_m[start[b]:half], block)
-            stored += rasterize_pixels_min_abs(bins.pixel[half:sel.stop],
-                                               bins.diff_m[half:sel.stop], block)
+            stored += rasterize_pixels_min_abs(order.pixel[start[b]:half],
+                                               d[start[b]:half], block)
+            stored += rasterize_pixels_min_abs(order.pixel[half:sel.stop],
+                                               d[half:sel.stop], block)
             parts.append(block)
-        assert stored == n_whole
+        assert stored == kept == n_whole
         assert np.concatenate(parts, axis=1).tobytes() == whole.tobytes()
 
 
 def test_banded_raster_validates():
-    bins = bin_by_band(np.array([0.1]), np.array([0.0]), np.array([0.01]), grid=GRID,
-                       band_cols=10, threshold_m=0.3)
+    order, d, _ = banded(np.array([0.1]), np.array([0.0]), np.array([0.01]), 10)
     block = np.full((GRID.n_z, 10), np.nan, np.float32)
     with pytest.raises(ValueError, match="outside the block"):
-        rasterize_pixels_min_abs(np.array([GRID.n_z * 10], np.int32), bins.diff_m, block)
+        rasterize_pixels_min_abs(np.array([GRID.n_z * 10], np.int32), d, block)
     with pytest.raises(ValueError, match="int32"):
-        rasterize_pixels_min_abs(bins.pixel.astype(np.int64), bins.diff_m, block)
+        rasterize_pixels_min_abs(order.pixel.astype(np.int64), d, block)
     with pytest.raises(ValueError, match="C-contiguous"):
-        rasterize_pixels_min_abs(bins.pixel, bins.diff_m, block[:, ::2])
+        rasterize_pixels_min_abs(order.pixel, d, block[:, ::2])
     with pytest.raises(ValueError, match="band_cols"):
-        bin_by_band(np.zeros(1), np.zeros(1), np.zeros(1), grid=GRID, band_cols=0,
-                    threshold_m=0.3)
+        band_order(np.zeros(1), np.zeros(1), grid=GRID, band_cols=0)
+    with pytest.raises(ValueError, match="threshold_m"):
+        kept_differences(np.zeros(1), order, threshold_m=-1.0)
+    with pytest.raises(ValueError, match="indexes more"):
+        kept_differences(np.zeros(0), order, threshold_m=0.3)
+
+
+def test_nan_differences_never_change_a_pixel():
+    block = np.full((2, 3), np.nan, np.float32)
+    block[0, 0] = 0.02
+    pix = np.array([0, 0, 4, 4], np.int32)
+    n = rasterize_pixels_min_abs(pix, np.array([np.nan, 0.05, np.nan, np.nan], np.float32), block)
+    assert n == 1
+    assert block[0, 0] == np.float32(0.02) and np.isnan(block[1, 1])

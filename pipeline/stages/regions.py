@@ -203,12 +203,31 @@ def run_regions(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str
         "gap_m": float(getattr(rp, "gap_m", DEFAULT_GAP_M)),
         "gap_px": getattr(rp, "gap_px", None),
     }
+    # every method's bands in one round of tasks: one tail of uneven last tasks, not one per
+    # method with the workers idle while the driver merges each
+    plans = {m: plan_regions(store, m, n_workers=runner.n_workers, **options)
+             for m in cfg.methods}
+    params = {m: store.read_reference(m) for m in cfg.methods}
+    items = [(m, band) for m in cfg.methods for band in plans[m].bands]
+    results = runner.map("regions", _band_item, items, store.url, plans, params)
     info: dict[str, Any] = {}
     for method in cfg.methods:
-        regions, plan = _compute(store, method, runner, **options)
+        plan = plans[method]
+        mine = [r for (m, _b), r in zip(items, results, strict=True) if m == method]
+        found = []
+        for k in range(len(KINDS)):
+            found += merge_partials([r[k] for r in mine], plan.grid, plan.rule)
+        regions = number_regions(found)
         write_regions(store, method, regions, plan)
         info[f"regions_{method}"] = len(regions)
     return info
+
+
+def _band_item(item: tuple[str, tuple[int, int]], store_url: str,
+               plans: Mapping[str, RegionsPlan],
+               params: Mapping[str, dict[str, Any]]) -> list[BandPartials]:
+    method, band = item
+    return band_task(band, store_url, plans[method], params[method])
 
 
 def regions_table(store: FurnaceStore, method: str) -> list[dict[str, Any]]:

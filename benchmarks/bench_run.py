@@ -13,6 +13,13 @@ count (with its date), from which ``speedup_1_to_2`` is taken when both are ther
 
 Every repeat's time is kept (``run_s_each``): the first repeat also pays the workers' first
 imports and numba cache loads (about 1-3 s), which the median of two repeats halves.
+
+    python benchmarks/bench_run.py --each nominal,strips,bspline,robust [--repeats 3]
+
+runs each method alone (the paper's Table 2 compares such runs: B-spline 2.06 x nominal), the
+methods interleaved in every repeat on one cluster after a warm-up round, and writes each one's
+median and its ratio to the nominal run of the same rounds to
+``benchmarks/results/run-each-<N>M.json``.
 """
 
 from __future__ import annotations
@@ -57,7 +64,11 @@ def main() -> None:
     ap.add_argument("--pixel-m", type=float, default=None, help="map pixel (default: auto)")
     ap.add_argument("--no-cloudcompare", action="store_true",
                     help="skip the CloudCompare load (quick iterations; the ratio is then null)")
+    ap.add_argument("--each", default=None,
+                    help="comma-separated methods to run one at a time, against nominal")
     args = ap.parse_args()
+    if args.each:
+        return each_method(args)
     points = int(args.points * 1_000_000)
     out = simulated(points)
     cfg = load_job(str(out / "job.toml"), env={})
@@ -106,6 +117,42 @@ def main() -> None:
         result["speedup_1_to_2"] = round(by_workers["1"]["run_s_median"]
                                          / by_workers["2"]["run_s_median"], 3)
     write_results(name, result)
+
+
+def each_method(args: argparse.Namespace) -> None:
+    """Every method of ``--each`` alone, interleaved, with its ratio to nominal's run."""
+    from pipeline.config import load_job
+    from pipeline.job import run_job
+    from pipeline.runner import Runner
+
+    methods = list(dict.fromkeys(["nominal", *args.each.split(",")]))
+    points = int(args.points * 1_000_000)
+    out = simulated(points)
+    base = load_job(str(out / "job.toml"), env={})
+    base = dataclasses.replace(base, store=str(WORK / f"run-{points // 1_000_000}M.zarr"))
+    times: dict[str, list[float]] = {m: [] for m in methods}
+    stages: dict[str, list[dict[str, float]]] = {m: [] for m in methods}
+    with Runner(None, workers=args.workers) as runner:
+        for round_ in range(args.repeats + 1):   # round 0 warms the workers up, not counted
+            for m in methods:
+                cfg = dataclasses.replace(base, methods=(m,))
+                t0 = time.perf_counter()
+                summary = run_job(cfg, runner, force=True)
+                if round_:
+                    times[m].append(time.perf_counter() - t0)
+                    stages[m].append(summary.times_s)
+    nominal = median(times["nominal"])
+    row = {
+        "points": points, "workers": args.workers, "repeats": args.repeats,
+        "methods": {m: {"run_s_median": round(median(times[m]), 3),
+                        "run_s_each": [round(t, 3) for t in times[m]],
+                        "over_nominal": round(median(times[m]) / nominal, 3),
+                        "stage_s_median": {k: round(median([t[k] for t in stages[m]]), 3)
+                                           for k in stages[m][0]}}
+                    for m in methods},
+    }
+    print(row, file=sys.stderr)
+    write_results(f"run-each-{points // 1_000_000}M", row)
 
 
 def previous_by_workers(name: str) -> dict:

@@ -90,6 +90,7 @@ __all__ = [
     "RegionGrid",
     "RegionRule",
     "accumulate_pixels",
+    "active_row_runs",
     "band_layout",
     "band_partials",
     "chessboard_distance",
@@ -358,24 +359,21 @@ def label_band(block: np.ndarray, *, halo: int, sign: int, min_depth_m: float,
     filled = np.empty(shape, dtype=np.bool_)
     bridged = np.empty(shape, dtype=np.bool_)
     unfilled = np.empty(shape, dtype=np.bool_)
+    # B lies in the active row runs (the whole band when gap_px is 0)
+    runs = active_row_runs(mask, gap_px) if gap_px > 0 else [(0, block.shape[0])]
     if gap_px > 0:
-        # dist_M (capped at 2 g + 1): dil(M) = dist_M <= g; the closing erodes that by g
-        cap = 2 * gap_px + 1
-        d_mask = _chebyshev(mask, cap)
-        dil = d_mask <= gap_px
-        closed = square_filter(dil, gap_px, erode=True).view(np.uint8)
-        del dil
-        healthy = np.empty(block.shape, dtype=np.uint8)
-        _healthy(block, mask, healthy)
-        d_healthy = _chebyshev(healthy, cap)
-        del healthy
-        _classify(block, mask, d_mask, d_healthy, closed, gap_px, halo, observed, filled,
-                  bridged, unfilled)
-        del d_mask, d_healthy, closed
+        if sum(b - a for a, b in runs) < block.shape[0]:
+            # the rows far from every past-depth pixel: no class but unfilled NaN
+            observed[:] = False
+            filled[:] = False
+            bridged[:] = False
+            np.logical_not(np.isfinite(block[:, halo:halo + width]), out=unfilled)
+        for a, b in runs:
+            _classify_rows(block[a:b], mask[a:b], gap_px, halo, observed[a:b], filled[a:b],
+                           bridged[a:b], unfilled[a:b])
     else:
         _classify_no_gap(block, mask, halo, observed, filled, bridged, unfilled)
-    labels = np.empty(shape, dtype=np.int32)
-    n = int(ndimage.label(bridged, structure=_EIGHT, output=labels))
+    labels, n = _label_runs(bridged, runs)
     del bridged
     # holes: the other unobserved pixels, 4-connected (see _label_holes)
     holes = np.zeros(shape, dtype=np.int32)
@@ -383,13 +381,68 @@ def label_band(block: np.ndarray, *, halo: int, sign: int, min_depth_m: float,
     foot = (observed | filled).view(np.uint8)
     edges = block[:, [halo - 1, halo + width]]
     edge_ok = ~(np.isfinite(edges) & (mask[:, [halo - 1, halo + width]] == 0))
-    count = int(_hole_candidates(unfilled.view(np.uint8), foot, edge_ok.view(np.uint8),
+    need = (foot.any(axis=1) | unfilled.all(axis=1)).view(np.uint8)
+    count = int(_hole_candidates(unfilled.view(np.uint8), foot, edge_ok.view(np.uint8), need,
                                  candidate))
     del foot
     bad = np.ones(count + 2, dtype=np.bool_)
     n_holes = int(_label_holes(unfilled, candidate, count, holes, bad))
     del unfilled, candidate
     return BandLabels(labels, n, observed, filled, holes, n_holes, bad[:n_holes + 1].copy())
+
+
+def active_row_runs(mask: np.ndarray, gap_px: int) -> list[tuple[int, int]]:
+    """Runs ``[a, b)`` of the rows within ``3 gap_px + 2`` of a row with a nonzero ``mask``
+    pixel, merged where they touch (empty when the mask is).
+
+    Outside them the classes are known without distances: a pixel there is more than 2 g + 1
+    rows from every past-depth pixel (so not observed, filled or bridged), and inside them the
+    distances that decide a class (dist_M <= g, and dist_H <= 2 g where dist_M <= g) only look
+    at rows of the same run. So classifying each run as a block of its own gives the classes of
+    the whole band, and a sparse map (most of its rows far from deterioration) skips most of the
+    distance transforms."""
+    margin = 3 * int(gap_px) + 2
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return []
+    starts = np.maximum(rows - margin, 0)
+    stops = np.minimum(rows + margin + 1, mask.shape[0])
+    breaks = np.flatnonzero(starts[1:] > stops[:-1])
+    firsts = np.concatenate([[0], breaks + 1])
+    lasts = np.concatenate([breaks, [rows.size - 1]])
+    return [(int(starts[i]), int(stops[j])) for i, j in zip(firsts, lasts, strict=True)]
+
+
+def _label_runs(bridged: np.ndarray, runs: list[tuple[int, int]]) -> tuple[np.ndarray, int]:
+    """8-connected labels of ``bridged`` (nonzero only inside ``runs``, which no component
+    crosses), numbered in raster order as one labelling of the whole array numbers them."""
+    labels = np.zeros(bridged.shape, dtype=np.int32)
+    n = 0
+    for a, b in runs:
+        part = labels[a:b]
+        k = int(ndimage.label(bridged[a:b], structure=_EIGHT, output=part))
+        if n and k:
+            part[part > 0] += n
+        n += k
+    return labels, n
+
+
+def _classify_rows(block: np.ndarray, mask: np.ndarray, gap_px: int, halo: int,
+                   observed: np.ndarray, filled: np.ndarray, bridged: np.ndarray,
+                   unfilled: np.ndarray) -> None:
+    """The pixel classes of a block of whole rows (``gap_px`` > 0), written into the views."""
+    # dist_M (capped at 2 g + 1): dil(M) = dist_M <= g; the closing erodes that by g
+    cap = 2 * gap_px + 1
+    d_mask = _chebyshev(mask, cap)
+    dil = d_mask <= gap_px
+    closed = square_filter(dil, gap_px, erode=True).view(np.uint8)
+    del dil
+    healthy = np.empty(block.shape, dtype=np.uint8)
+    _healthy(block, mask, healthy)
+    d_healthy = _chebyshev(healthy, cap)
+    del healthy
+    _classify(block, mask, d_mask, d_healthy, closed, gap_px, halo, observed, filled,
+              bridged, unfilled)
 
 
 def _hole_neighbours(bl: BandLabels) -> np.ndarray:
@@ -565,9 +618,13 @@ def chessboard_distance(mask: np.ndarray, cap: int) -> np.ndarray:
 
 
 @ngjit
-def _hole_candidates(unfilled, foot, edge_ok, cand):  # pragma: no cover - compiled
+def _hole_candidates(unfilled, foot, edge_ok, need, cand):  # pragma: no cover - compiled
     """cand = the candidate pixels C (see above; uint8 0/1 inputs: unfilled, footprint, and per
-    row whether the halo pixel past each border column is not healthy); returns how many."""
+    row whether the halo pixel past each border column is not healthy); returns how many.
+
+    ``need[r]`` is 0 on rows with no footprint pixel that are not unfilled from border to
+    border: a candidate's row runs end at footprint pixels or at the borders, so such a row
+    has none, and only the column states pass through it."""
     h, w = unfilled.shape
     one = np.uint8(1)
     # down the rows: the run above ends at a footprint pixel (state of the pixel above), ...
@@ -580,6 +637,9 @@ def _hole_candidates(unfilled, foot, edge_ok, cand):  # pragma: no cover - compi
             fp = foot[r - 1]
             for c in range(w):
                 state[c] = (up[c] & state[c]) | ((one - up[c]) & fp[c])
+        if need[r] == 0:
+            o[:] = 0
+            continue
         for c in range(w):
             o[c] = u[c] & state[c]
         # ... along the row: the run on the left ends at a footprint pixel or the border
@@ -599,6 +659,8 @@ def _hole_candidates(unfilled, foot, edge_ok, cand):  # pragma: no cover - compi
             fd = foot[r + 1]
             for c in range(w):
                 state[c] = (dn[c] & state[c]) | ((one - dn[c]) & fd[c])
+        if need[r] == 0:
+            continue
         for c in range(w):
             o[c] &= state[c]
         ok = edge_ok[r, 1]

@@ -14,11 +14,13 @@ from tasks.regions import (
     KINDS,
     RegionGrid,
     RegionRule,
+    active_row_runs,
     band_layout,
     band_partials,
     chessboard_distance,
     gap_pixels,
     halo_columns,
+    label_band,
     merge_partials,
     pixel_area_m2,
     regions_of_map,
@@ -530,6 +532,93 @@ def test_matches_the_naive_reference(seed):
     for band_cols in (None, int(rng.integers(1, n_theta))):
         got = regions_of_map(d, grid, rule, wavy, band_cols=band_cols)
         assert_same_regions(got, want)
+
+
+def sparse_map(seed: int, n_z: int, n_theta: int) -> np.ndarray:
+    """Healthy noise with deterioration in two row windows far apart, NaN columns running from
+    one window to the other (holes across the rows between them) and scattered NaN."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(0.0, 0.01, (n_z, n_theta))
+    for r0 in (int(rng.integers(2, 8)), n_z - int(rng.integers(8, 14))):
+        for _ in range(int(rng.integers(1, 4))):
+            c0 = int(rng.integers(0, n_theta))
+            h, w = int(rng.integers(1, 5)), int(rng.integers(2, n_theta // 2))
+            cols = np.arange(c0, c0 + w) % n_theta
+            d[r0:r0 + h, cols] += rng.choice([-1, 1]) * rng.uniform(0.06, 0.12)
+    for _ in range(int(rng.integers(1, 4))):
+        c = int(rng.integers(0, n_theta))
+        d[int(rng.integers(4, 10)):n_z - int(rng.integers(5, 12)), c:c + int(rng.integers(1, 3))] = np.nan
+    d[rng.random(d.shape) < rng.uniform(0.0, 0.3)] = np.nan
+    return d.astype(np.float32)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_sparse_rows_match_the_naive_reference(seed):
+    """Maps whose deterioration leaves most rows far from any past-depth pixel: the classes are
+    then found on the active row runs only (``active_row_runs``), which must change nothing."""
+    rng = np.random.default_rng(seed)
+    n_z, n_theta = int(rng.integers(56, 72)), int(rng.integers(16, 30))
+    grid = make_grid(n_z, n_theta, pixel_z_m=0.05)
+    d = sparse_map(seed, n_z, n_theta)
+    rule = RegionRule(0.05, int(rng.integers(1, 3)), 0.0)
+    runs = [active_row_runs(np.isfinite(d) & (sign * d >= 0.05), rule.gap_px)
+            for sign in (1, -1)]
+    assert any(sum(b - a for a, b in r) < n_z for r in runs), "the sparse path is not taken"
+    want = [r for kind in KINDS for r in naive_regions(d, grid, rule, wavy, kind)]
+    for band_cols in (None, int(rng.integers(1, n_theta))):
+        got = regions_of_map(d, grid, rule, wavy, band_cols=band_cols)
+        assert_same_regions(got, want)
+
+
+@pytest.mark.parametrize("gap_px", [1, 2, 3])
+def test_classes_on_active_runs_equal_the_whole_band(monkeypatch, gap_px):
+    """``label_band`` classifies the active row runs only; every class (and so every label and
+    hole) must be the one the whole band gives, also where NaN leaves healthy pixels far away."""
+    import tasks.regions as regions_mod
+
+    rng = np.random.default_rng(gap_px)
+    halo = 2 * gap_px
+    blocks = []
+    for _ in range(40):
+        n_z, w = int(rng.integers(40, 90)), int(rng.integers(6, 20)) + 2 * halo
+        d = rng.normal(0.0, 0.01, (n_z, w))
+        for _ in range(int(rng.integers(1, 3))):
+            # a blob past the depth inside a NaN zone reaching 0..3 g + 2 rows above and
+            # below it across the whole width: its healthy neighbours are straight up or down
+            r, c = int(rng.integers(8, n_z - 12)), int(rng.integers(0, w))
+            h = int(rng.integers(1, 4))
+            above, below = (int(x) for x in rng.integers(0, 3 * gap_px + 3, 2))
+            d[max(0, r - above):r + h + below, :] = np.nan
+            d[r:r + h, c:c + int(rng.integers(1, 4))] = 0.08
+        d[rng.random(d.shape) < rng.uniform(0.0, 0.4)] = np.nan
+        blocks.append(d.astype(np.float32))
+    fast = [label_band(b, halo=halo, sign=1, min_depth_m=0.05, gap_px=gap_px) for b in blocks]
+    sparse = sum(sum(b - a for a, b in active_row_runs((np.nan_to_num(x) >= 0.05), gap_px))
+                 < x.shape[0] for x in blocks)
+    assert sparse >= 20, "too few blocks take the sparse path"
+    monkeypatch.setattr(regions_mod, "active_row_runs", lambda mask, g: [(0, mask.shape[0])])
+    for b, got in zip(blocks, fast, strict=True):
+        want = label_band(b, halo=halo, sign=1, min_depth_m=0.05, gap_px=gap_px)
+        for name in ("labels", "observed", "filled", "holes", "hole_bad"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+        assert (got.n, got.n_holes) == (want.n, want.n_holes)
+
+
+def test_active_row_runs_are_the_dilated_rows():
+    rng = np.random.default_rng(4)
+    for shape, g in [((200, 9), 1), ((90, 4), 3), ((40, 5), 2), ((7, 3), 4)]:
+        mask = np.zeros(shape, np.uint8)
+        mask[rng.integers(0, shape[0], 3), rng.integers(0, shape[1], 3)] = 1
+        want = ndimage.binary_dilation(mask.any(axis=1), iterations=3 * g + 2)
+        got = np.zeros(shape[0], bool)
+        runs = active_row_runs(mask, g)
+        for a, b in runs:
+            assert not got[a:b].any()
+            got[a:b] = True
+        np.testing.assert_array_equal(got, want)
+        # runs are separated by at least one inactive row
+        assert all(b1 < a2 for (_, b1), (a2, _) in zip(runs, runs[1:], strict=False))
+    assert active_row_runs(np.zeros((5, 5), np.uint8), 2) == []
 
 
 def test_merge_checks_its_input():

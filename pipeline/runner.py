@@ -30,6 +30,19 @@ LOCAL_SCHEDULERS = ("sync", "threads")
 WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1"}
 
 
+def worker_pre_spawn_env() -> dict[str, Any]:
+    """Dask's pre-spawn environment of nanny workers without ``MALLOC_TRIM_THRESHOLD_``.
+
+    Dask sets it to 64 KiB so that workers hand freed memory back at once; but every task here
+    allocates tens of megabytes of fresh arrays, and with the threshold each allocation is new
+    pages to fault in and zero: the circle fits of the 20 M point furnace took 2.69 s instead of
+    2.15 s, reading its sections 0.82 s instead of 0.43 s. glibc's own dynamic thresholds keep
+    the freed arrays for the next task instead."""
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    return env
+
+
 def _numba_single_thread() -> None:
     os.environ["NUMBA_NUM_THREADS"] = "1"
 
@@ -87,10 +100,11 @@ class Runner:
             self.client = Client(self.scheduler)
         else:
             n = self.workers or os.cpu_count() or 1
-            self.cluster = LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                env=dict(WORKER_ENV), silence_logs=logging.ERROR,
-            )
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_pre_spawn_env()}):
+                self.cluster = LocalCluster(
+                    n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                    env=dict(WORKER_ENV), silence_logs=logging.ERROR,
+                )
             self.client = Client(self.cluster)
         self._stack.callback(self._close)
         if self.performance_report:

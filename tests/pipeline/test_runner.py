@@ -58,3 +58,19 @@ def test_a_task_error_is_raised_as_it_was_raised(runner):
         p.result()
     # the runner is still usable after a failed group
     assert runner.map("sq", slow_square, [7], 0.0) == [49]
+
+
+def _worker_environment() -> dict[str, str | None]:
+    import os
+
+    names = ("NUMBA_NUM_THREADS", "ZARR_THREADING__MAX_WORKERS", "MALLOC_TRIM_THRESHOLD_")
+    return {k: os.environ.get(k) for k in names}
+
+
+def test_local_workers_are_single_threaded_and_keep_freed_memory():
+    """One thread a worker for numba and Zarr's codecs, and glibc's own trim threshold (Dask's
+    64 KiB one makes every task fault in fresh pages for its arrays)."""
+    with Runner(None, workers=1) as r:
+        env = r.client.run(_worker_environment)
+    assert list(env.values()) == [{"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1",
+                                   "MALLOC_TRIM_THRESHOLD_": None}]

@@ -30,16 +30,19 @@ LOCAL_SCHEDULERS = ("sync", "threads")
 WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1"}
 
 
-def worker_pre_spawn_env() -> dict[str, Any]:
-    """Dask's pre-spawn environment of nanny workers without ``MALLOC_TRIM_THRESHOLD_``.
+#: glibc's malloc thresholds in the workers, set before they start. Dask's nanny sets
+#: MALLOC_TRIM_THRESHOLD_=65536 so that workers hand freed memory back at once; but setting it
+#: also turns off glibc's dynamic thresholds, which leaves the mmap threshold at 128 KiB: every
+#: array a task allocates is then fresh pages to fault in and zero (the circle fits of the 20 M
+#: point furnace took 2.69 s instead of 2.15 s, reading its sections 0.82 s instead of 0.43 s).
+#: These are the values the dynamic thresholds reach (32 MiB mmap, twice that trim), fixed.
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_TRIM_THRESHOLD_": "67108864"}
 
-    Dask sets it to 64 KiB so that workers hand freed memory back at once; but every task here
-    allocates tens of megabytes of fresh arrays, and with the threshold each allocation is new
-    pages to fault in and zero: the circle fits of the 20 M point furnace took 2.69 s instead of
-    2.15 s, reading its sections 0.82 s instead of 0.43 s. glibc's own dynamic thresholds keep
-    the freed arrays for the next task instead."""
+
+def worker_pre_spawn_env() -> dict[str, Any]:
+    """Dask's pre-spawn environment of nanny workers with :data:`WORKER_MALLOC` in it."""
     env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
-    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    env.update(WORKER_MALLOC)
     return env
 
 

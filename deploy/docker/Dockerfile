@@ -14,6 +14,7 @@ COPY pyproject.toml README.md ./
 COPY pipeline ./pipeline
 COPY tasks ./tasks
 COPY storage ./storage
+COPY deploy/dask/furnace.yaml /etc/dask/furnace.yaml
 RUN pip install --no-cache-dir ".[serve,readers,s3]"
 
 USER furnace

@@ -12,6 +12,10 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+from pathlib import Path
+
+#: the workers' Dask settings (malloc thresholds), in the repository's deploy/dask
+DASK_CONFIG_DIR = Path(__file__).resolve().parent.parent / "dask"
 
 
 def main() -> int:
@@ -33,7 +37,8 @@ def main() -> int:
         processes=1,
         memory="4GiB",
         walltime=args.walltime,
-        job_script_prologue=["export NUMBA_NUM_THREADS=1", "export ZARR_THREADING__MAX_WORKERS=1"],
+        job_script_prologue=["export NUMBA_NUM_THREADS=1", "export ZARR_THREADING__MAX_WORKERS=1",
+                             f"export DASK_CONFIG={DASK_CONFIG_DIR}"],
         worker_extra_args=["--lifetime", "110m", "--lifetime-stagger", "5m",
                            "--lifetime-restart"],
     )

@@ -94,3 +94,13 @@ def test_check_catches_a_wrong_option():
         check_furnace_args(["batch", "m.toml", "--no-such-option"])
     with pytest.raises(AssertionError):
         check_furnace_args(["frobnicate"])
+
+
+def test_deployed_workers_get_the_local_clusters_malloc_thresholds():
+    from pipeline.runner import WORKER_MALLOC
+
+    cfg = yaml.safe_load((DEPLOY / "dask" / "furnace.yaml").read_text())
+    env = cfg["distributed"]["nanny"]["pre-spawn-environ"]
+    assert {k: str(v) for k, v in env.items()} == WORKER_MALLOC
+    assert "COPY deploy/dask/furnace.yaml /etc/dask/" in (DEPLOY / "docker" / "Dockerfile").read_text()
+    assert "DASK_CONFIG" in (DEPLOY / "slurm" / "furnace_batch.py").read_text()

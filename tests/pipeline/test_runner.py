@@ -63,14 +63,17 @@ def test_a_task_error_is_raised_as_it_was_raised(runner):
 def _worker_environment() -> dict[str, str | None]:
     import os
 
-    names = ("NUMBA_NUM_THREADS", "ZARR_THREADING__MAX_WORKERS", "MALLOC_TRIM_THRESHOLD_")
+    names = ("NUMBA_NUM_THREADS", "ZARR_THREADING__MAX_WORKERS", "MALLOC_TRIM_THRESHOLD_",
+             "MALLOC_MMAP_THRESHOLD_")
     return {k: os.environ.get(k) for k in names}
 
 
 def test_local_workers_are_single_threaded_and_keep_freed_memory():
-    """One thread a worker for numba and Zarr's codecs, and glibc's own trim threshold (Dask's
-    64 KiB one makes every task fault in fresh pages for its arrays)."""
+    """One thread a worker for numba and Zarr's codecs, and malloc thresholds that keep freed
+    arrays for the next task (Dask's 64 KiB trim threshold makes every task fault in fresh
+    pages for its arrays)."""
     with Runner(None, workers=1) as r:
         env = r.client.run(_worker_environment)
     assert list(env.values()) == [{"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1",
-                                   "MALLOC_TRIM_THRESHOLD_": None}]
+                                   "MALLOC_TRIM_THRESHOLD_": "67108864",
+                                   "MALLOC_MMAP_THRESHOLD_": "33554432"}]

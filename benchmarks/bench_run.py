@@ -110,6 +110,8 @@ def main() -> None:
     }
     print(row, file=sys.stderr)
     name = f"run-{args.methods.replace(',', '+')}-{points // 1_000_000}M"
+    if args.pixel_m is not None:  # a map size of its own, not a worker count of the default
+        name += f"-{round(row['map_megapixels'])}mpx"
     by_workers = previous_by_workers(name)
     by_workers[str(args.workers)] = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), **row}
     result = {**row, "by_workers": dict(sorted(by_workers.items()))}

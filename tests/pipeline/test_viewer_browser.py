@@ -123,7 +123,8 @@ def wait_value(driver, previous: str | None = None) -> dict:
     def ready(d):
         el = d.find_element(By.ID, "value")
         key = el.get_attribute("data-difference-m")
-        return key not in (None, previous) and {"text": el.text, "diff": key,
+        # "" is what an earlier click outside the map left: not this click's answer yet
+        return key not in (None, "", previous) and {"text": el.text, "diff": key,
                                                  "row": el.get_attribute("data-row"),
                                                  "col": el.get_attribute("data-col")}
     return WebDriverWait(driver, 30).until(ready)

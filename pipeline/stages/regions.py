@@ -175,10 +175,15 @@ def _compute(store: FurnaceStore, method: str, runner: Runner,
     params = store.read_reference(method)
     results = runner.map(f"regions {method}", band_task, list(plan.bands), store.url, plan,
                          params)
+    return _merge(results, plan), plan
+
+
+def _merge(results: Sequence[list[BandPartials]], plan: RegionsPlan) -> list[dict[str, Any]]:
+    """The numbered regions from every band's partials (``band_task`` results, in band order)."""
     found = []
     for k in range(len(KINDS)):
         found += merge_partials([r[k] for r in results], plan.grid, plan.rule)
-    return number_regions(found), plan
+    return number_regions(found)
 
 
 def write_regions(store: FurnaceStore, method: str, regions: Sequence[Mapping[str, Any]],
@@ -212,13 +217,9 @@ def run_regions(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str
     results = runner.map("regions", _band_item, items, store.url, plans, params)
     info: dict[str, Any] = {}
     for method in cfg.methods:
-        plan = plans[method]
         mine = [r for (m, _b), r in zip(items, results, strict=True) if m == method]
-        found = []
-        for k in range(len(KINDS)):
-            found += merge_partials([r[k] for r in mine], plan.grid, plan.rule)
-        regions = number_regions(found)
-        write_regions(store, method, regions, plan)
+        regions = _merge(mine, plans[method])
+        write_regions(store, method, regions, plans[method])
         info[f"regions_{method}"] = len(regions)
     return info
 

@@ -23,10 +23,37 @@ __all__ = ["downsample2", "pyramid_shapes", "source_slices"]
 def _downsample2(block, out):  # pragma: no cover - compiled
     h, w = block.shape
     oh, ow = out.shape
+    zero = 0.0
+    # full 2 x 2 cells, unrolled and branch-free: the same four values added in the same order
+    # (row by row) as the general loop below, so the same bits
+    fh, fw = h // 2, w // 2
+    for i in range(fh):
+        top = block[2 * i]
+        bot = block[2 * i + 1]
+        o = out[i]
+        for j in range(fw):
+            a = np.float64(top[2 * j])
+            b = np.float64(top[2 * j + 1])
+            c = np.float64(bot[2 * j])
+            d = np.float64(bot[2 * j + 1])
+            fa = np.isfinite(a)
+            fb = np.isfinite(b)
+            fc = np.isfinite(c)
+            fd = np.isfinite(d)
+            s = zero
+            s += a if fa else zero
+            s += b if fb else zero
+            s += c if fc else zero
+            s += d if fd else zero
+            n = np.int64(fa) + np.int64(fb) + np.int64(fc) + np.int64(fd)
+            o[j] = s / n if n > 0 else np.nan
+    # the last row and column of an odd size: cells with the values that exist
     for i in range(oh):
-        r0 = 2 * i
-        r1 = min(r0 + 2, h)
         for j in range(ow):
+            if i < fh and j < fw:
+                continue
+            r0 = 2 * i
+            r1 = min(r0 + 2, h)
             c0 = 2 * j
             c1 = min(c0 + 2, w)
             s = 0.0

@@ -45,6 +45,27 @@ def test_downsample2_matches_naive(shape, dtype):
     np.testing.assert_allclose(got, naive_downsample2(a), rtol=1e-6, equal_nan=True)
 
 
+@pytest.mark.parametrize("shape", [(2, 2), (6, 8), (7, 9), (31, 30), (64, 65)])
+def test_downsample2_is_the_row_order_float64_mean_bit_for_bit(shape):
+    """Every cell is sum(finite values, row by row, in float64) / count, rounded once to the
+    block's dtype: the unrolled full cells and the edge cells alike, signed zeros included."""
+    rng = np.random.default_rng(shape[0] * 100 + shape[1])
+    a = random_map(rng, shape)
+    a[::3, ::2] = -0.0
+    a[1::5, :] = np.inf
+    want = np.full(((shape[0] + 1) // 2, (shape[1] + 1) // 2), np.nan, np.float32)
+    for i in range(want.shape[0]):
+        for j in range(want.shape[1]):
+            vals = [float(v) for v in a[2 * i:2 * i + 2, 2 * j:2 * j + 2].ravel()
+                    if np.isfinite(v)]
+            if vals:
+                s = 0.0
+                for v in vals:
+                    s += v
+                want[i, j] = np.float32(s / len(vals))
+    assert downsample2(a).tobytes() == want.tobytes()
+
+
 def test_downsample2_known_values():
     a = np.array([[1.0, np.nan, 5.0], [3.0, np.nan, np.nan], [np.nan, np.nan, -2.0]])
     np.testing.assert_array_equal(downsample2(a), [[2.0, 5.0], [np.nan, -2.0]])

@@ -161,70 +161,6 @@ class Runner:
         """
         return Pending(self, label, fn, list(items), args, kwargs)
 
-    def map_reduce(self, label: str, fn: Callable[..., Any], items: Sequence[Any],
-                   combine: Callable[[Any, Any], Any], *args: Any) -> Any:
-        """``fn(item, *args)`` per item, summed by ``combine`` in a balanced binary tree.
-
-        The tree is fixed by item order (pairs (0, 1), (2, 3), ...), never by which task
-        finishes first, so the total is the same on any number of workers.
-        """
-        items = list(items)
-        if not items:
-            raise ValueError("map_reduce needs at least one item")
-        self.tasks += 2 * len(items) - 1
-        with self._stage(label, len(items)) as advance:
-            if self.client is None:
-                return self._reduce_local(fn, items, combine, args, advance)
-            return self._reduce_distributed(label, fn, items, combine, args, advance)
-
-    def _reduce_local(self, fn, items, combine, args, advance) -> Any:
-        from dask.callbacks import Callback
-
-        level = [dask.delayed(fn, pure=False)(item, *args) for item in items]
-        n_leaves = len(level)
-        while len(level) > 1:
-            nxt = [dask.delayed(combine, pure=False)(level[i], level[i + 1])
-                   for i in range(0, len(level) - 1, 2)]
-            if len(level) % 2:
-                nxt.append(level[-1])
-            level = nxt
-        done = [0]
-
-        class _Tick(Callback):
-            def _posttask(self, key, result, dsk, state, worker_id):  # noqa: ANN001
-                if done[0] < n_leaves:
-                    done[0] += 1
-                    advance()
-
-        with _Tick():
-            (total,) = dask.compute(level[0], scheduler=self.scheduler)
-        return total
-
-    def _reduce_distributed(self, label, fn, items, combine, args, advance) -> Any:
-        from distributed import as_completed
-
-        client = self.client
-        token = uuid.uuid4().hex[:8]
-        leaves = client.map(fn, items, *[[a] * len(items) for a in args], pure=False,
-                            key=[f"{label}-{token}-{i}" for i in range(len(items))], retries=0)
-        level, depth = list(leaves), 0
-        while len(level) > 1:
-            depth += 1
-            nxt = [client.submit(combine, level[i], level[i + 1], pure=False, retries=0,
-                                 key=f"{label}-{token}-sum{depth}-{i}")
-                   for i in range(0, len(level) - 1, 2)]
-            if len(level) % 2:
-                nxt.append(level[-1])
-            level = nxt
-        try:
-            for fut in as_completed(leaves):
-                if fut.status == "error":
-                    fut.result()
-                advance()
-            return level[0].result()
-        finally:
-            client.cancel([f for f in leaves + level if not f.done()])
-
     @contextlib.contextmanager
     def _stage(self, label: str, total: int) -> Iterator[Callable[[], None]]:
         if self.progress is None:
@@ -248,6 +184,7 @@ class Pending:
         self.fn = fn
         self.args = args
         self.kwargs = kwargs
+        self._bound = _Bound(fn, args, kwargs)
         self._token = uuid.uuid4().hex[:8]
         self._futures: list[Any] = []
         self._results: list[Any] = []
@@ -279,16 +216,16 @@ class Pending:
         if r.client is None:
             if self._error is None:  # after a failure the group runs nothing more
                 try:
-                    self._results += _compute_local(r.scheduler, self.fn, items, self.args,
-                                                    self.kwargs, self._advance)
+                    self._results += _compute_local(r.scheduler, self._bound, items,
+                                                    self._advance)
                 except Exception as exc:  # raised by completed() / result(), as on a cluster
                     self._error = exc
             return
         first = len(self._futures)
         n = len(items)
         self._futures += r.client.map(
-            self.fn, items, *[[a] * n for a in self.args], pure=False, retries=0,
-            key=[f"{self.label}-{self._token}-{first + i}" for i in range(n)], **self.kwargs)
+            self._bound, items, pure=False, retries=0,
+            key=[f"{self.label}-{self._token}-{first + i}" for i in range(n)])
 
     def completed(self) -> Iterator[tuple[int, Any]]:
         """(item index, result) of every task not yet yielded, as they finish."""
@@ -348,12 +285,36 @@ class Pending:
             self._stage.__exit__(None, None, None)
 
 
-def _compute_local(scheduler: str | None, fn: Callable[..., Any], items: list[Any],
-                   args: tuple[Any, ...], kwargs: dict[str, Any],
+class _Bound:
+    """``fn(item, *args, **kwargs)`` as a callable of the item alone.
+
+    A stage's constant arguments (plans, every method's reference parameters: nested lists of
+    thousands of floats) travel inside it: Dask pickles the one object once for all the tasks
+    that share it and never walks it looking for collections or futures, where arguments given
+    task by task are walked for every task (0.6 s of the driver for a four-method raster stage
+    on the local schedulers).
+    """
+
+    __slots__ = ("fn", "args", "kwargs")
+
+    def __init__(self, fn: Callable[..., Any], args: tuple[Any, ...],
+                 kwargs: dict[str, Any]) -> None:
+        self.fn = fn
+        self.args = args
+        self.kwargs = kwargs
+
+    def __call__(self, item: Any) -> Any:
+        return self.fn(item, *self.args, **self.kwargs)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_Bound, (self.fn, self.args, self.kwargs))
+
+
+def _compute_local(scheduler: str | None, fn: Callable[[Any], Any], items: list[Any],
                    advance: Callable[[], None]) -> list[Any]:
     from dask.callbacks import Callback
 
-    tasks = [dask.delayed(fn, pure=False)(item, *args, **kwargs) for item in items]
+    tasks = [dask.delayed(fn, pure=False)(item) for item in items]
 
     class _Tick(Callback):
         def _posttask(self, key, result, dsk, state, worker_id):  # noqa: ANN001

@@ -123,21 +123,21 @@ def _diff_name(method: str) -> str:
 def bin_tile(job: BinJob, store_url: str, references: dict[str, dict[str, Any]],
              axis: dict[str, Any], plan: RasterPlan, threshold_m: float) -> dict[str, Any]:
     """Stage one point tile by band: its points' pixels (read and taken to the map frame once)
-    and each method's differences; returns the band counts and each method's kept points."""
+    and each method's differences; returns the band counts."""
     store = FurnaceStore.open(store_url, mode="r+")
     xyz = store.read_xyz(job.k, job.c0, job.c1)
     theta, z, r = cylindrical_finite(AxisFrame.from_dict(axis), xyz)
     del xyz
     order = band_order(theta, z, grid=plan.grid, band_cols=plan.band_cols)
     arrays: dict[str, np.ndarray] = {"pixel": order.pixel}
-    kept: dict[str, int] = {}
     for method, params in references.items():
         diff = surface_class(method).from_params(params).difference(theta, z, r)
-        arrays[_diff_name(method)], kept[method] = kept_differences(diff, order,
-                                                                    threshold_m=threshold_m)
+        # the band tasks count the points each method keeps (points_mapped_<method>)
+        arrays[_diff_name(method)], _kept = kept_differences(diff, order,
+                                                             threshold_m=threshold_m)
         del diff
     store.write_staged(job.key, arrays, order.counts)
-    out = {"counts": order.counts.tolist(), "kept": kept}
+    out = {"counts": order.counts.tolist()}
     store.mark_task_done(STAGE, job.mark, out)
     return out
 

@@ -310,16 +310,35 @@ class _Bound:
         return (_Bound, (self.fn, self.args, self.kwargs))
 
 
+class _Call:
+    """A task of a local graph: ``fn(items[i])``, with no arguments for Dask to walk (a tile
+    job's lists and arrays were traversed item by item: 1.8 s of a 20 M point run)."""
+
+    __slots__ = ("fn", "items", "i")
+
+    def __init__(self, fn: Callable[[Any], Any], items: list[Any], i: int) -> None:
+        self.fn = fn
+        self.items = items
+        self.i = i
+
+    def __call__(self) -> Any:
+        return self.fn(self.items[self.i])
+
+
 def _compute_local(scheduler: str | None, fn: Callable[[Any], Any], items: list[Any],
                    advance: Callable[[], None]) -> list[Any]:
+    from dask.base import get_scheduler
     from dask.callbacks import Callback
 
-    tasks = [dask.delayed(fn, pure=False)(item) for item in items]
+    token = uuid.uuid4().hex[:8]
+    keys = [f"local-{token}-{i}" for i in range(len(items))]
+    graph = {k: (_Call(fn, items, i),) for i, k in enumerate(keys)}
 
     class _Tick(Callback):
         def _posttask(self, key, result, dsk, state, worker_id):  # noqa: ANN001
             advance()
 
+    get = get_scheduler(scheduler=scheduler)
     with _Tick():
-        results = dask.compute(*tasks, scheduler=scheduler)
+        results = get(graph, keys)
     return list(results)

@@ -21,7 +21,7 @@ from typing import Any
 import fsspec
 
 from pipeline.config import JobConfig
-from pipeline.runner import Pending, Runner
+from pipeline.runner import Finishing, Runner
 from storage.errors import FurnaceError, StoreError
 from storage.store import FurnaceStore, remove_store, store_exists
 
@@ -112,7 +112,7 @@ def run_job(
     # a stage whose last tasks still run while the next stage starts (the raster stage's
     # pyramid and quicklook tasks beside the regions): it is marked complete, before any later
     # stage, once they are done
-    unfinished: list[tuple[str, dict[str, Any], Pending]] = []
+    unfinished: list[tuple[str, dict[str, Any], Finishing]] = []
     try:
         for stage in wanted:
             if store.is_complete(stage):
@@ -122,7 +122,7 @@ def run_job(
             if on_stage:
                 on_stage(stage)
             t0 = time.perf_counter()
-            tail: Pending | None = None
+            tail: Finishing | None = None
             if stage == "ingest":
                 slicing = None
                 if "sections" in wanted:
@@ -182,7 +182,7 @@ def _complete(store: FurnaceStore, summary: JobSummary, stage: str, info: dict[s
 
 
 def _finish_stages(store: FurnaceStore, summary: JobSummary,
-                   unfinished: list[tuple[str, dict[str, Any], Pending]]) -> None:
+                   unfinished: list[tuple[str, dict[str, Any], Finishing]]) -> None:
     """Wait for the stages still finishing and mark them complete, in stage order."""
     while unfinished:
         stage, info, tail = unfinished[0]

@@ -14,7 +14,7 @@ import logging
 import os
 import uuid
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import dask
 
@@ -168,6 +168,15 @@ class Runner:
         else:
             with self.progress.stage(label, total) as advance:
                 yield advance
+
+
+class Finishing(Protocol):
+    """Work a stage leaves running beside the next one (a :class:`Pending`, or a stage's own
+    wrapper of one): ``wait`` raises what failed, ``cancel`` stops what has not run."""
+
+    def wait(self) -> None: ...
+
+    def cancel(self) -> None: ...
 
 
 class Pending:

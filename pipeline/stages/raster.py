@@ -12,7 +12,9 @@
    chunks, for every method;
 3. *pyramid*: one task per method writes the remaining (small) levels from the last band level
    and the quicklook. Level 0 is complete before they start, so ``start_raster`` returns them
-   running and the job starts the regions stage beside them.
+   running and the job starts the regions stage beside them. The staged tiles are deleted
+   beside them too, by a thread of the driver: deleting 1.4 GB of scratch (60 M points, four
+   methods) took 3.5 s while both workers waited.
 
 Each task owns whole output chunks; no two write the same chunk; no process holds the map.
 """
@@ -20,6 +22,7 @@ Each task owns whole output chunks; no two write the same chunk; no process hold
 from __future__ import annotations
 
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -71,6 +74,36 @@ class RasterPlan:
         return min(int(math.log2(self.band_chunks)), len(self.shapes) - 1)
 
 
+#: a band task's map blocks (float32, every method) stay under this many bytes
+BAND_BYTES = 400e6
+
+
+def choose_band(n_chunk_cols: int, n_workers: int, bytes_per_chunk_col: int) -> int:
+    """Band width in chunk columns: a power of two up to 8 whose blocks fit ``BAND_BYTES``,
+    the widest of those whose bands spread over the workers within 5 % of the best spread
+    (chunk columns on the busiest worker, each band going to the least busy one as Dask hands
+    them out); then narrower while that leaves a worker fewer than two bands.
+
+    Five bands of four chunk columns on two workers keep one worker busy for three bands while
+    the other waits out the third (measured: 1.1 s of a 60 M point, four-method map stage);
+    ten bands of two finish together."""
+    n_workers = max(int(n_workers), 1)
+    fits = [b for b in (8, 4, 2, 1) if b == 1 or b * bytes_per_chunk_col <= BAND_BYTES]
+
+    def busiest(b: int) -> int:
+        loads = [0] * n_workers
+        for c0 in range(0, n_chunk_cols, b):
+            loads[loads.index(min(loads))] += min(b, n_chunk_cols - c0)
+        return max(loads)
+
+    # narrower bands cost more reads of every staged tile: take the widest within 5 % of the best
+    best = min(busiest(b) for b in fits)
+    band = max(b for b in fits if busiest(b) <= 1.05 * best)
+    while band > 1 and math.ceil(n_chunk_cols / band) < 2 * n_workers:
+        band //= 2
+    return band
+
+
 def plan_raster(cfg: JobConfig, store: FurnaceStore, n_workers: int,
                 band_chunks: int | None = None) -> RasterPlan:
     """The map grid and its bands (``band_chunks`` given: as a resumed run recorded)."""
@@ -87,13 +120,7 @@ def plan_raster(cfg: JobConfig, store: FurnaceStore, n_workers: int,
     grid = plan_grid(z_min, z_max, mean_r, pixel_m=pixel)
     chunk = cfg.raster.chunk
     n_chunk_cols = math.ceil(grid.n_theta / chunk)
-    # the widest power-of-two band (<= 8 chunks) that still gives every worker two bands
-    band = 8
-    while band > 1 and math.ceil(n_chunk_cols / band) < 2 * n_workers:
-        band //= 2
-    # a band's height x width float32 per method must stay well under a worker's memory
-    while band > 1 and grid.n_z * chunk * band * 4 * len(cfg.methods) > 400e6:
-        band //= 2
+    band = choose_band(n_chunk_cols, n_workers, grid.n_z * chunk * 4 * len(cfg.methods))
     if band_chunks is not None:
         band = int(band_chunks)
     shapes = tuple(pyramid_shapes((grid.n_z, grid.n_theta), maps.TILE))
@@ -201,8 +228,31 @@ def finish_map(method: str, store_url: str, plan: RasterPlan) -> None:
     quicklook(store, method, plan)
 
 
+class Tail:
+    """The stage's last work, running beside the next stage: the pyramid tasks, and the
+    deletion of the staged tiles by a thread of the driver (every band is written, so nothing
+    reads them). ``wait`` and ``cancel`` as :class:`Pending`'s; either one returns only once
+    the deletion is over, so a finished or failed stage leaves no thread behind."""
+
+    def __init__(self, pyramids: Pending, store: FurnaceStore) -> None:
+        self.pyramids = pyramids
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="raster-cleanup")
+        self._cleanup: Future[None] = self._pool.submit(store.remove_staging, "raster")
+
+    def wait(self) -> None:
+        try:
+            self.pyramids.wait()
+        finally:
+            self._pool.shutdown(wait=True)
+        self._cleanup.result()
+
+    def cancel(self) -> None:
+        self.pyramids.cancel()
+        self._pool.shutdown(wait=True)
+
+
 def start_raster(cfg: JobConfig, store: FurnaceStore,
-                 runner: Runner) -> tuple[dict[str, Any], Pending]:
+                 runner: Runner) -> tuple[dict[str, Any], Tail]:
     """Level 0 and the band levels of every method's map; returns the stage's numbers and the
     still running tasks that finish the pyramids and quicklooks (level 0 is complete, so the
     regions stage can start beside them). The stage is complete when they are."""
@@ -264,11 +314,10 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
     for per_method in [*stored, *(v for k, v in done.items() if k.startswith("band-"))]:
         for method, n in per_method.items():
             mapped[method] += int(n)
-    store.remove_staging("raster")
     for method in cfg.methods:
         info[f"points_mapped_{method}"] = mapped[method]
-    tail = runner.submit("pyramid", finish_map, list(cfg.methods), store.url, plan)
-    return info, tail
+    pyramids = runner.submit("pyramid", finish_map, list(cfg.methods), store.url, plan)
+    return info, Tail(pyramids, store)
 
 
 def run_raster(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, Any]:

@@ -397,6 +397,39 @@ _SECTOR_ROUNDS = 6
 _SECTOR_POINTS = 8192
 
 
+#: tangents of the sector borders inside a quadrant (the sectors are 10 degrees; 9 a quadrant)
+_SECTOR_TANS = np.tan(np.arange(1, _SECTORS // 4) * (2.0 * np.pi / _SECTORS))
+
+
+@ngjit
+def _sector_of(dx, dy, tans):  # pragma: no cover - compiled
+    """Sector (0 .. _SECTORS - 1) of direction (dx, dy): ``floor((atan2(dy, dx) + pi) /
+    width)``, from the quadrant of (-dx, -dy) and the border tangents inside it (no
+    trigonometry: atan2 was most of the sector refinement's time). A point within rounding of
+    a border may fall on either side of it, as with atan2."""
+    u = -dx
+    v = -dy
+    if u > 0.0 and v >= 0.0:
+        q = 0
+        a, b = u, v
+    elif u <= 0.0 and v > 0.0:
+        q = 1
+        a, b = v, -u
+    elif u < 0.0 and v <= 0.0:
+        q = 2
+        a, b = -u, -v
+    else:
+        q = 3
+        a, b = -v, u
+    k = 0
+    for t in tans:
+        if b >= a * t:
+            k += 1
+        else:
+            break
+    return q * tans.shape[0] + q + k
+
+
 @ngjit
 def _sector_refine(x, y, cx, cy, r, window, outer, scratch):  # pragma: no cover - compiled
     """One sector-median refinement of a circle (module docstring, step 3)."""
@@ -408,14 +441,13 @@ def _sector_refine(x, y, cx, cy, r, window, outer, scratch):  # pragma: no cover
     ux = np.empty(n)
     uy = np.empty(n)
     counts = np.zeros(_SECTORS, dtype=np.int64)
-    width = 2.0 * np.pi / _SECTORS
+    tans = _SECTOR_TANS
     for j in range(n):
         dx = x[j] - cx
         dy = y[j] - cy
         d = np.sqrt(dx * dx + dy * dy)
         if abs(d - r) <= window and d > 0.0:
-            a = np.arctan2(dy, dx) + np.pi
-            k = min(int(a / width), _SECTORS - 1)
+            k = _sector_of(dx, dy, tans)
             sec[j] = k
             counts[k] += 1
             dist[j] = d

@@ -262,3 +262,18 @@ def test_sector_refinement_centres_a_strongly_distorted_section() -> None:
     assert err < 0.01
     assert err_plain > 5 * err  # without the step the centre leans towards the arcs
     assert refined.radius_m[0] == pytest.approx(1.6, abs=0.03)
+
+
+def test_sector_of_a_direction_is_the_atan2_sector():
+    from tasks.circles import _SECTOR_TANS, _SECTORS, _sector_of
+
+    rng = np.random.default_rng(7)
+    width = 2.0 * np.pi / _SECTORS
+    # random directions, and directions a micro-radian either side of every sector border
+    borders = np.arange(_SECTORS) * width - np.pi
+    ang = np.concatenate([rng.uniform(-np.pi, np.pi, 20_000), borders + 1e-6, borders - 1e-6])
+    scale = rng.uniform(1e-3, 50.0, ang.size)
+    dx, dy = scale * np.cos(ang), scale * np.sin(ang)
+    got = np.array([_sector_of(a, b, _SECTOR_TANS) for a, b in zip(dx, dy, strict=True)])
+    want = np.minimum(((np.arctan2(dy, dx) + np.pi) / width).astype(np.int64), _SECTORS - 1)
+    assert np.array_equal(got, want)

@@ -1,0 +1,84 @@
+"""Gather the benchmark results into ``benchmarks/results/summary.json`` (what the README quotes).
+
+    python benchmarks/summary.py [--note TEXT]
+
+Reads the files the other benchmarks wrote (``run-*.json``, ``ingest.json``, ``tiles.json``,
+``table3.json``; a missing one leaves its entries out) and keeps, for each, the figures a reader
+compares: medians, per-core rates, stage times, peak memory and the ratios between runs of the
+same session (1 -> 2 workers, all methods or each method against nominal).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import RESULTS  # noqa: E402
+
+FOUR = "nominal+strips+bspline+robust"
+
+
+def _load(name: str) -> dict[str, Any] | None:
+    path = RESULTS / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _run(result: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in result.items() if k not in ("by_workers", "machine")}
+
+
+def summarise(note: str | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if note:
+        out["_note"] = note
+    ingest = _load("ingest")
+    if ingest:
+        out["ingest"] = ingest["runs"]
+    for points in (20, 60):
+        nominal = _load(f"run-nominal-{points}M")
+        suffix = "" if points == 20 else f"_{points}M"
+        if nominal:
+            per = nominal["by_workers"]
+            if "2" in per:
+                out[f"run_2_workers{suffix}"] = per["2"]
+            if "1" in per:
+                out[f"run_1_worker{suffix}"] = per["1"]
+            if "speedup_1_to_2" in nominal:
+                out[f"speedup_1_to_2{suffix}"] = nominal["speedup_1_to_2"]
+        four = _load(f"run-{FOUR}-{points}M")
+        if four:
+            out[f"run_all_four_methods{suffix}"] = _run(four)
+            if nominal and "2" in nominal["by_workers"]:
+                ratio = four["run_s_median"] / nominal["by_workers"]["2"]["run_s_median"]
+                out[f"all_four_over_nominal{suffix}"] = round(ratio, 3)
+                out[f"per_added_method{suffix}"] = round((ratio - 1.0) / 3.0, 3)
+    each = _load("run-each-20M")
+    if each:
+        out["run_each_method_alone"] = _run(each)
+    big = sorted(RESULTS.glob("run-nominal-20M-*mpx.json"))
+    if big:
+        out["run_large_map"] = _run(json.loads(big[-1].read_text()))
+    for name in ("tiles", "table3"):
+        data = _load(name)
+        if data:
+            out[name] = {k: v for k, v in data.items() if k != "machine"}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--note", help="how the figures were taken (kept as _note)")
+    args = ap.parse_args()
+    data = summarise(args.note)
+    path = RESULTS / "summary.json"
+    path.write_text(json.dumps(data, indent=1) + "\n")
+    print(f"wrote {path}: {', '.join(data)}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

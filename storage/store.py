@@ -15,9 +15,8 @@ Layout::
     _staging/<key>/        scratch of the shuffles between stages (raw arrays + meta.json, not
                            Zarr), removed when the stage that reads them ends
 
-The float arrays of ``points/`` and ``sections/`` are uncompressed on a local file system,
-lz4 + shuffle on object stores (``point_codecs``); the sections' plane and scan indices
-(sorted runs) always lz4. Every array is written in whole chunks, each by exactly one task. The root ``stages``
+``points/`` and ``sections/`` are uncompressed on a local file system, lz4 + shuffle on object
+stores (``point_codecs``). Every array is written in whole chunks, each by exactly one task. The root ``stages``
 attribute is written by the driver only, after every task of a stage has finished, so a store
 whose stage is not listed there is never read as complete.
 """
@@ -46,7 +45,7 @@ BULK_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle),)
 
 
 def point_codecs(url: str) -> tuple[BloscCodec, ...] | None:
-    """Codecs of the float arrays of ``points/`` and ``sections/``, read back in full: none on a
+    """Codecs of ``points/`` and ``sections/``, which each stage reads back in full: none on a
     local file system, where lz4 + shuffle (1.6x smaller) halved the arrays' write and read
     speed (~750 MB/s against ~2.5 GB/s: 5 % of a 20 M point run); ``BULK_CODECS`` on object
     stores, where the bytes cost more than the codec."""
@@ -281,9 +280,9 @@ class FurnaceStore:
         g.create_array("xyz", shape=(n_points, 3), chunks=(inner, 3), dtype="f8",
                        compressors=codecs, dimension_names=("point", "xyz"))
         g.create_array("plane", shape=(n_points,), chunks=(inner,), dtype="i4",
-                       compressors=BULK_CODECS, dimension_names=("point",))
+                       compressors=codecs, dimension_names=("point",))
         g.create_array("scan", shape=(n_points,), chunks=(inner,), dtype="i2",
-                       compressors=BULK_CODECS, dimension_names=("point",))
+                       compressors=codecs, dimension_names=("point",))
         off = g.create_array("offsets", shape=offsets.shape, chunks=offsets.shape, dtype="i8",
                              dimension_names=("plane_edge",))
         off[:] = offsets

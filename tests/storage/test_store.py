@@ -131,7 +131,6 @@ def test_points_are_stored_exactly_raw_on_disk_and_compressed_on_object_stores(s
                          np.zeros(5, np.int16))
     assert np.array_equal(store.read_sections(0, 5)[0], xyz[0, :5])
     local = not store.url.startswith("memory://")
-    for name in ("points/0/xyz", "points/0/intensity", "sections/xyz"):
+    for name in ("points/0/xyz", "points/0/intensity", "sections/xyz", "sections/plane"):
         compressors = store.root[name].compressors
         assert (len(compressors) == 0) == local, (name, compressors)
-    assert len(store.root["sections/plane"].compressors) == 1  # sorted runs: always lz4

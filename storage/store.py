@@ -15,8 +15,7 @@ Layout::
     _staging/<key>/        scratch of the shuffles between stages (raw arrays + meta.json, not
                            Zarr), removed when the stage that reads them ends
 
-``points/`` and ``sections/`` are uncompressed on a local file system, lz4 + shuffle on object
-stores (``point_codecs``). Every array is written in whole chunks, each by exactly one task. The root ``stages``
+Every array is written in whole chunks, each by exactly one task. The root ``stages``
 attribute is written by the driver only, after every task of a stage has finished, so a store
 whose stage is not listed there is never read as complete.
 """
@@ -42,15 +41,6 @@ FORMAT_VERSION = 1
 
 #: fast codecs for bulk float data (PERFORMANCE.md: the v3 default zstd is 3-6x slower)
 BULK_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle),)
-
-
-def point_codecs(url: str) -> tuple[BloscCodec, ...] | None:
-    """Codecs of ``points/`` and ``sections/``, which each stage reads back in full: none on a
-    local file system, where lz4 + shuffle (1.6x smaller) halved the arrays' write and read
-    speed (~750 MB/s against ~2.5 GB/s: 5 % of a 20 M point run); ``BULK_CODECS`` on object
-    stores, where the bytes cost more than the codec."""
-    fs, _path = _fs_and_path(url)
-    return None if _is_local(fs) else BULK_CODECS
 #: largest Zarr chunk of the sections arrays, points (a task writes several)
 SECTION_READ_POINTS = 262144
 
@@ -211,15 +201,14 @@ class FurnaceStore:
         """Create ``points/<k>`` with its arrays (no data written yet; an old one is replaced)."""
         # the attributes go with the group's creation: one metadata write, not two
         g = self.root.create_group(f"points/{k}", overwrite=True, attributes=dict(attrs))
-        codecs = point_codecs(self.url)
         g.create_array(
             "xyz", shape=(columns, rows, 3), chunks=(chunk_columns, rows, 3), dtype="f8",
-            fill_value=np.nan, compressors=codecs, dimension_names=("column", "row", "xyz"),
+            fill_value=np.nan, compressors=BULK_CODECS, dimension_names=("column", "row", "xyz"),
             overwrite=True,
         )
         g.create_array(
             "intensity", shape=(columns, rows), chunks=(chunk_columns, rows), dtype="f4",
-            fill_value=np.nan, compressors=codecs, dimension_names=("column", "row"),
+            fill_value=np.nan, compressors=BULK_CODECS, dimension_names=("column", "row"),
             overwrite=True,
         )
         if has_rgb:
@@ -276,13 +265,12 @@ class FurnaceStore:
         # SECTION_READ_POINTS and a range read decodes little more than it needs (shards of
         # small chunks measured no faster to read and slower to write)
         inner = _inner_chunk(chunk, SECTION_READ_POINTS)
-        codecs = point_codecs(self.url)
         g.create_array("xyz", shape=(n_points, 3), chunks=(inner, 3), dtype="f8",
-                       compressors=codecs, dimension_names=("point", "xyz"))
+                       compressors=BULK_CODECS, dimension_names=("point", "xyz"))
         g.create_array("plane", shape=(n_points,), chunks=(inner,), dtype="i4",
-                       compressors=codecs, dimension_names=("point",))
+                       compressors=BULK_CODECS, dimension_names=("point",))
         g.create_array("scan", shape=(n_points,), chunks=(inner,), dtype="i2",
-                       compressors=codecs, dimension_names=("point",))
+                       compressors=BULK_CODECS, dimension_names=("point",))
         off = g.create_array("offsets", shape=offsets.shape, chunks=offsets.shape, dtype="i8",
                              dimension_names=("plane_edge",))
         off[:] = offsets

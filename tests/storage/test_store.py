@@ -115,22 +115,3 @@ def test_a_short_staged_file_is_an_error_not_fewer_rows(tmp_path):
     with pytest.raises(StoreError, match="holds 5 of the 10"):
         store.read_staged("a/b", ["x"], 0, 10)
     np.testing.assert_array_equal(store.read_staged("a/b", ["x"], 1, 4)["x"], [1.0, 2.0, 3.0])
-
-
-def test_points_are_stored_exactly_raw_on_disk_and_compressed_on_object_stores(store):
-    rng = np.random.default_rng(3)
-    xyz = rng.normal(0.0, 20.0, (10, 7, 3))
-    xyz[2, 3] = np.nan
-    intensity = rng.random((10, 7)).astype(np.float32)
-    store.create_points(0, columns=10, rows=7, chunk_columns=4, has_rgb=False, attrs={})
-    for c0 in (0, 4, 8):
-        store.write_points(0, c0, xyz[c0:c0 + 4], intensity[c0:c0 + 4], None)
-    assert np.array_equal(store.read_xyz(0, 0, 10), xyz, equal_nan=True)
-    store.create_sections(5, np.array([0, 2, 5]), interval_m=0.05, k0=0, chunk_points=5)
-    store.write_sections(0, xyz[0, :5], np.array([0, 0, 1, 1, 1], np.int32),
-                         np.zeros(5, np.int16))
-    assert np.array_equal(store.read_sections(0, 5)[0], xyz[0, :5])
-    local = not store.url.startswith("memory://")
-    for name in ("points/0/xyz", "points/0/intensity", "sections/xyz", "sections/plane"):
-        compressors = store.root[name].compressors
-        assert (len(compressors) == 0) == local, (name, compressors)

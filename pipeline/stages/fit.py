@@ -31,7 +31,6 @@ from tasks.axis import fit_axis
 from tasks.circles import fit_circles
 from tasks.frame import AxisFrame
 from tasks.profile import Segment, segments_from_dicts
-from tasks.segments import segment_profile
 from tasks.surfaces import surface_class
 
 #: section points a fit task reads at most (whole planes)
@@ -116,7 +115,16 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, An
     params = {"band_m": c.band_m, "iterations": c.iterations, "min_inliers": c.min_inliers,
               "min_inlier_fraction": c.min_inlier_fraction}
     stride = max(1, math.ceil(lay.n_points / SAMPLE_POINTS))
-    results = runner.map("circles", circles_task, groups, store.url, params, cfg.seed, stride)
+    circles = runner.submit("circles", circles_task, groups, store.url, params, cfg.seed, stride)
+    try:
+        # imported here, while the circle tasks run, not at the top: the workers import this
+        # module for circles_task, and scipy.optimize (the profile's fits) cost each of them
+        # ~0.4 s of a cold run's circle fits, the driver as much with the workers waiting
+        from tasks.segments import segment_profile
+    except BaseException:
+        circles.cancel()
+        raise
+    results = circles.result()
     fits = [f for f, _ in results]
     plane = np.concatenate([f.plane for f in fits])
     ok = np.concatenate([f.ok for f in fits])

@@ -81,3 +81,14 @@ def test_large_jobs_fit_a_strided_sample(paper_job, tmp_path, monkeypatch):
     # and it is not the full sample's fit
     assert references(store)["robust"] != alone_on_the_sample(store, 1, surface_params(paper_job))[
         "robust"]
+
+
+def test_the_workers_circle_tasks_do_not_import_the_profile_fits():
+    # a worker imports this module for circles_task; scipy.optimize (the driver's profile
+    # segmentation) cost each worker ~0.4 s of a cold run
+    import subprocess
+    import sys
+
+    code = ("import sys, pipeline.stages.fit; "
+            "sys.exit(int('scipy.optimize' in sys.modules or 'tasks.segments' in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0

@@ -10,6 +10,7 @@ in the task, with no retries (Dask retries only lost workers, never data errors)
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import uuid
@@ -319,29 +320,16 @@ class _Bound:
         return (_Bound, (self.fn, self.args, self.kwargs))
 
 
-class _Call:
-    """A task of a local graph: ``fn(items[i])``, with no arguments for Dask to walk (a tile
-    job's lists and arrays were traversed item by item: 1.8 s of a 20 M point run)."""
-
-    __slots__ = ("fn", "items", "i")
-
-    def __init__(self, fn: Callable[[Any], Any], items: list[Any], i: int) -> None:
-        self.fn = fn
-        self.items = items
-        self.i = i
-
-    def __call__(self) -> Any:
-        return self.fn(self.items[self.i])
-
-
 def _compute_local(scheduler: str | None, fn: Callable[[Any], Any], items: list[Any],
                    advance: Callable[[], None]) -> list[Any]:
     from dask.base import get_scheduler
     from dask.callbacks import Callback
 
+    # a plain graph of argument-free calls: Dask walks a delayed call's arguments, and a tile
+    # job's lists and arrays were traversed item by item (1.8 s of a 20 M point run)
     token = uuid.uuid4().hex[:8]
     keys = [f"local-{token}-{i}" for i in range(len(items))]
-    graph = {k: (_Call(fn, items, i),) for i, k in enumerate(keys)}
+    graph = {k: (functools.partial(fn, item),) for k, item in zip(keys, items, strict=True)}
 
     class _Tick(Callback):
         def _posttask(self, key, result, dsk, state, worker_id):  # noqa: ANN001

@@ -49,9 +49,8 @@ def _downsample2(block, out):  # pragma: no cover - compiled
             o[j] = s / n if n > 0 else np.nan
     # the last row and column of an odd size: cells with the values that exist
     for i in range(oh):
-        for j in range(ow):
-            if i < fh and j < fw:
-                continue
+        # rows of full cells: only their last column (when the width is odd)
+        for j in range(fw if i < fh else 0, ow):
             r0 = 2 * i
             r1 = min(r0 + 2, h)
             c0 = 2 * j

@@ -97,8 +97,9 @@ def choose_band(n_chunk_cols: int, n_workers: int, bytes_per_chunk_col: int) -> 
         return max(loads)
 
     # narrower bands cost more reads of every staged tile: take the widest within 5 % of the best
-    best = min(busiest(b) for b in fits)
-    band = max(b for b in fits if busiest(b) <= 1.05 * best)
+    spread = {b: busiest(b) for b in fits}
+    best = min(spread.values())
+    band = max(b for b in fits if spread[b] <= 1.05 * best)
     while band > 1 and math.ceil(n_chunk_cols / band) < 2 * n_workers:
         band //= 2
     return band

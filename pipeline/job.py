@@ -23,7 +23,7 @@ import fsspec
 from pipeline.config import JobConfig
 from pipeline.runner import Finishing, Runner
 from storage.errors import FurnaceError, StoreError
-from storage.store import FurnaceStore, remove_store, store_exists
+from storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exists
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,11 @@ def open_or_create(cfg: JobConfig, *, force: bool) -> tuple[FurnaceStore, bool]:
     if store_exists(cfg.store) and not force:
         store = FurnaceStore.open(cfg.store, mode="r+")
         old = store.attrs.get("fingerprint")
+        if store.format_version != FORMAT_VERSION:
+            raise StoreError(
+                f"{cfg.store}: the store is of format {store.format_version}, this version of the "
+                f"software writes format {FORMAT_VERSION} and cannot resume it; use --force to "
+                "replace it or choose another --out")
         if old != fp:
             raise StoreError(
                 f"{cfg.store}: the store holds another job's results (different inputs or "

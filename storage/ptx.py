@@ -128,6 +128,9 @@ class ScanChunk:
     intensity: np.ndarray  #: (ncols, rows) float32, NaN where missing
     rgb: np.ndarray | None  #: (ncols, rows, 3) uint8 when the scan has 7 values a line
     columns: tuple[int, int]
+    #: (ncols, rows, 3) float32 metres from the origin the read was given (and xyz then what
+    #: they make again), else None
+    offsets: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -447,7 +450,7 @@ def read_chunk(header: ScanHeader, chunk: int) -> ScanChunk:
 
 
 def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
-                 stop_byte: int) -> ScanChunk:
+                 stop_byte: int, origin: Sequence[float] | None = None) -> ScanChunk:
     """Read and parse columns ``[c0, c1)`` of a scan, given their byte range.
 
     For a read that does not follow the header's chunks (a chunk with halo columns of its
@@ -460,6 +463,9 @@ def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
         As :func:`read_chunk`.
     ValueError
         An empty or out-of-range column range.
+
+    With ``origin``, the points also come as float32 offsets from it (``ScanChunk.offsets``,
+    as the store keeps them) and ``xyz`` is what those offsets make again.
     """
     if not 0 <= c0 < c1 <= header.columns:
         raise ValueError(f"columns [{c0}, {c1}) are not inside the {header.columns} columns of "
@@ -469,8 +475,8 @@ def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
                                  data_line=header.data_line + c0 * header.rows,
                                  chunk_offsets=(int(start_byte), int(stop_byte)))
     with fsspec.open(header.path, "rb") as f:
-        out = _read_chunks(f, window, 0, 1)
-    return ScanChunk(out.xyz, out.intensity, out.rgb, (c0, c1))
+        out = _read_chunks(f, window, 0, 1, origin)
+    return ScanChunk(out.xyz, out.intensity, out.rgb, (c0, c1), out.offsets)
 
 
 def read_scan(header: ScanHeader) -> ScanChunk:
@@ -479,7 +485,8 @@ def read_scan(header: ScanHeader) -> ScanChunk:
         return _read_chunks(f, header, 0, header.n_chunks)
 
 
-def _read_chunks(f: IO[bytes], header: ScanHeader, c_from: int, c_to: int) -> ScanChunk:
+def _read_chunks(f: IO[bytes], header: ScanHeader, c_from: int, c_to: int,
+                 origin: Sequence[float] | None = None) -> ScanChunk:
     start = header.chunk_offsets[c_from]
     stop = header.chunk_offsets[c_to]
     c0 = header.chunk_columns_range(c_from)[0]
@@ -498,7 +505,8 @@ def _read_chunks(f: IO[bytes], header: ScanHeader, c_from: int, c_to: int) -> Sc
                                  "indexed")
         n += got
     try:
-        parsed = parse_point_lines(buf, n_lines, header.n_values, header.matrix_array())
+        parsed = parse_point_lines(buf, n_lines, header.n_values, header.matrix_array(),
+                                   None if origin is None else np.asarray(origin, np.float64))
     except TextParseError as e:
         message = e.message
         if e.code == ERR_LINE_COUNT:
@@ -510,6 +518,7 @@ def _read_chunks(f: IO[bytes], header: ScanHeader, c_from: int, c_to: int) -> Sc
         intensity=parsed.intensity.reshape(shape),
         rgb=None if parsed.rgb is None else parsed.rgb.reshape(*shape, 3),
         columns=(c0, c1),
+        offsets=None if parsed.offsets is None else parsed.offsets.reshape(*shape, 3),
     )
 
 

@@ -3,10 +3,12 @@
 Layout::
 
     /                      attrs: job, software, axis, segments, stages, fingerprint
-    points/<k>/xyz         (columns, rows, 3) float64 world metres, NaN = missing return
+    points/<k>/xyz         (columns, rows, 3) float32 metres from the group's ``origin``
+                           attribute (world = origin + xyz in float64), NaN = missing return
     points/<k>/intensity   (columns, rows) float32
     points/<k>/rgb         (columns, rows, 3) uint8, when the scan has colours
-    sections/xyz           (n, 3) float64, CSR by plane (see ``offsets``)
+    sections/xyz           (n, 3) float32 metres from the group's ``origin`` attribute (as
+                           points/), CSR by plane (see ``offsets``)
     sections/plane         (n,) int32 plane index i; the plane's height is (k0 + i) * interval_m
     sections/scan          (n,) int16 scan index k
     sections/offsets       (planes + 1,) int64
@@ -37,10 +39,42 @@ from storage.errors import StoreError
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+#: 2: points/<k>/xyz as float32 offsets from the scan's origin (1: float64 world metres)
+FORMAT_VERSION = 2
 
 #: fast codecs for bulk float data (PERFORMANCE.md: the v3 default zstd is 3-6x slower)
 BULK_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle),)
+#: the stored points: float32 offsets from a per-scan origin, the scan's registration translation
+#: to the millimetre (a scanner sees at most tens of metres, where a float32 offset is within 2 um
+#: of the parsed float64; PTX text holds 1 um). Float64 world metres were 3.3x the bytes after
+#: compression (lz4 does little for noisy float64 mantissas): writing a 1.7 M point chunk took
+#: 0.13 s, reading it 0.14 s; float32 offsets 0.034 s and 0.016 s.
+POINT_DTYPE = np.float32
+
+
+def point_origin(matrix: np.ndarray) -> tuple[float, float, float]:
+    """The origin of a scan's stored points: the translation of its registration matrix
+    (world = [x y z 1] . M), rounded to the millimetre."""
+    t = np.round(np.asarray(matrix, dtype=np.float64).reshape(4, 4)[3, :3], 3)
+    return (float(t[0]), float(t[1]), float(t[2]))
+
+
+def to_stored(xyz: np.ndarray, origin: Sequence[float]) -> np.ndarray:
+    """World points (..., 3) float64 as ``points/<k>/xyz`` stores them (the float64 difference
+    rounded to float32, in one pass)."""
+    out = np.empty(np.shape(xyz), dtype=POINT_DTYPE)
+    np.subtract(xyz, np.asarray(origin, dtype=np.float64), out=out, dtype=np.float64,
+                casting="unsafe")
+    return out
+
+
+def from_stored(offsets: np.ndarray, origin: Sequence[float]) -> np.ndarray:
+    """Stored points back to world metres, float64 (exactly what every reader of the store
+    sees, and what the PTX parser gives with an origin, so points sliced at ingest and points
+    read back agree bit for bit)."""
+    return np.add(offsets, np.asarray(origin, dtype=np.float64), dtype=np.float64)
+
+
 #: largest Zarr chunk of the sections arrays, points (a task writes several)
 SECTION_READ_POINTS = 262144
 
@@ -166,6 +200,10 @@ class FurnaceStore:
 
     # ------------------------------------------------------------------ attributes
     @property
+    def format_version(self) -> int:
+        return int(self.root.attrs.get("format_version", 0))
+
+    @property
     def attrs(self) -> dict[str, Any]:
         return dict(self.root.attrs)
 
@@ -196,13 +234,16 @@ class FurnaceStore:
         rows: int,
         chunk_columns: int,
         has_rgb: bool,
+        origin: Sequence[float],
         attrs: Mapping[str, Any],
     ) -> None:
-        """Create ``points/<k>`` with its arrays (no data written yet; an old one is replaced)."""
+        """Create ``points/<k>`` with its arrays (no data written yet; an old one is replaced);
+        ``origin`` (world metres) is what its stored points are offsets from."""
         # the attributes go with the group's creation: one metadata write, not two
-        g = self.root.create_group(f"points/{k}", overwrite=True, attributes=dict(attrs))
+        g = self.root.create_group(f"points/{k}", overwrite=True, attributes={
+            **dict(attrs), "origin": [float(v) for v in origin]})
         g.create_array(
-            "xyz", shape=(columns, rows, 3), chunks=(chunk_columns, rows, 3), dtype="f8",
+            "xyz", shape=(columns, rows, 3), chunks=(chunk_columns, rows, 3), dtype=POINT_DTYPE,
             fill_value=np.nan, compressors=BULK_CODECS, dimension_names=("column", "row", "xyz"),
             overwrite=True,
         )
@@ -237,7 +278,11 @@ class FurnaceStore:
         intensity: np.ndarray,
         rgb: np.ndarray | None,
     ) -> None:
-        """Write whole chunks of columns starting at column ``c0`` (chunk-aligned)."""
+        """Write whole chunks of columns starting at column ``c0`` (chunk-aligned); ``xyz`` as
+        :func:`to_stored` gives it for the scan's origin."""
+        if xyz.dtype != POINT_DTYPE:
+            raise ValueError(f"points are stored as {np.dtype(POINT_DTYPE)} offsets (to_stored), "
+                             f"not {xyz.dtype}")
         g = self.scan_group(k)
         c1 = c0 + xyz.shape[0]
         g["xyz"][c0:c1] = xyz
@@ -247,7 +292,21 @@ class FurnaceStore:
 
     def read_xyz(self, k: int, c0: int, c1: int) -> np.ndarray:
         """World coordinates of columns [c0, c1) of scan k, (c1 - c0, rows, 3) float64."""
-        return np.asarray(self.scan_group(k)["xyz"][c0:c1])
+        g = self.scan_group(k)
+        return from_stored(g["xyz"][c0:c1], self.point_origin(k, g))
+
+    def read_point_offsets(self, k: int, c0: int, c1: int) -> tuple[np.ndarray, tuple[float, ...]]:
+        """Columns [c0, c1) of scan k as stored (float32 offsets, (c1 - c0, rows, 3)) and their
+        origin: for readers that take the points to a frame of their own anyway (the
+        rasteriser), without a float64 copy of every point."""
+        g = self.scan_group(k)
+        return np.asarray(g["xyz"][c0:c1]), self.point_origin(k, g)
+
+    def point_origin(self, k: int, group: zarr.Group | None = None) -> tuple[float, float, float]:
+        """The world origin of scan k's stored points."""
+        g = self.scan_group(k) if group is None else group
+        o = g.attrs["origin"]
+        return (float(o[0]), float(o[1]), float(o[2]))
 
     def scan_shape(self, k: int) -> tuple[int, int, int]:
         """(columns, rows, chunk_columns) of scan k."""
@@ -256,16 +315,20 @@ class FurnaceStore:
 
     # ------------------------------------------------------------------ sections
     def create_sections(self, n_points: int, offsets: np.ndarray, *, interval_m: float, k0: int,
-                        chunk_points: int) -> None:
+                        chunk_points: int, origin: Sequence[float]) -> None:
+        """Create ``sections/``; ``origin`` (world metres) is what its points are offsets from
+        (float32, as ``points/``: reading float64 world metres was most of the circle fits'
+        time, 0.8 of 1.6 CPU-s on 9.8 M section points)."""
         chunk = max(1, min(chunk_points, max(n_points, 1)))
         g = self.root.create_group("sections", overwrite=True, attributes={
-            "interval_m": float(interval_m), "k0": int(k0), "chunk_points": int(chunk)})
+            "interval_m": float(interval_m), "k0": int(k0), "chunk_points": int(chunk),
+            "origin": [float(v) for v in origin]})
         # a task writes one chunk_points unit; readers (the fit's plane groups, ~0.5 M points)
         # read ranges that straddle units, so a unit is several Zarr chunks of at most
         # SECTION_READ_POINTS and a range read decodes little more than it needs (shards of
         # small chunks measured no faster to read and slower to write)
         inner = _inner_chunk(chunk, SECTION_READ_POINTS)
-        g.create_array("xyz", shape=(n_points, 3), chunks=(inner, 3), dtype="f8",
+        g.create_array("xyz", shape=(n_points, 3), chunks=(inner, 3), dtype=POINT_DTYPE,
                        compressors=BULK_CODECS, dimension_names=("point", "xyz"))
         g.create_array("plane", shape=(n_points,), chunks=(inner,), dtype="i4",
                        compressors=BULK_CODECS, dimension_names=("point",))
@@ -293,19 +356,29 @@ class FurnaceStore:
 
     def write_sections(self, start: int, xyz: np.ndarray, plane: np.ndarray,
                        scan: np.ndarray) -> None:
+        """Section points [start, start + len(xyz)) from world metres (float64)."""
         g = self.root["sections"]
         stop = start + xyz.shape[0]
-        g["xyz"][start:stop] = xyz
+        g["xyz"][start:stop] = to_stored(xyz, g.attrs["origin"])
         g["plane"][start:stop] = plane
         g["scan"][start:stop] = scan
 
+    def read_section_offsets(self, start: int, stop: int) -> tuple[np.ndarray, tuple[float, ...]]:
+        """Section points [start, stop) as stored (float32 offsets, (n, 3)) and their origin:
+        for readers that work relative to a point of their own anyway (the circle fits)."""
+        g = self.root["sections"]
+        o = g.attrs["origin"]
+        if stop <= start:
+            return np.empty((0, 3), dtype=POINT_DTYPE), tuple(float(v) for v in o)
+        return np.asarray(g["xyz"][start:stop]), tuple(float(v) for v in o)
+
     def read_sections(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(xyz, plane, scan) of section points [start, stop)."""
+        """(xyz in world metres, float64; plane; scan) of section points [start, stop)."""
         g = self.root["sections"]
         if stop <= start:
             return np.empty((0, 3)), np.empty(0, np.int32), np.empty(0, np.int16)
-        return (np.asarray(g["xyz"][start:stop]), np.asarray(g["plane"][start:stop]),
-                np.asarray(g["scan"][start:stop]))
+        return (from_stored(g["xyz"][start:stop], g.attrs["origin"]),
+                np.asarray(g["plane"][start:stop]), np.asarray(g["scan"][start:stop]))
 
     # ------------------------------------------------------------------ staging (shuffles)
     # A staged piece is scratch that one task writes and a few tasks of the next round read by

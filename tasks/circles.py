@@ -77,14 +77,15 @@ def fit_circles(
     seed: int = 0,
     plane_ids: np.ndarray | None = None,
     sector_window_m: float = 1.0,
+    origin: tuple[float, float] = (0.0, 0.0),
 ) -> CircleFits:
     """Fit one circle per plane to section points stored CSR by plane.
 
     Parameters
     ----------
     xy : ndarray, shape (n, 2) or (n, 3)
-        Section points, world metres; only the first two columns (x, y) are used. Plane ``i``
-        holds rows ``offsets[i]:offsets[i + 1]``.
+        Section points, float64 or float32, metres from ``origin``; only the first two columns
+        (x, y) are used. Plane ``i`` holds rows ``offsets[i]:offsets[i + 1]``.
     offsets : ndarray, shape (m + 1,)
         Non-decreasing row offsets into ``xy`` (need not start at 0).
     z_m : ndarray, shape (m,)
@@ -103,6 +104,9 @@ def fit_circles(
     plane_ids : ndarray of int, shape (m,), optional
         Global ids of the planes (default ``arange(m)``); they seed the random streams and are
         returned as ``CircleFits.plane``.
+    origin : (float, float)
+        World x, y of the points' origin, added to the centres (each plane is fitted relative
+        to its mean point, in float64).
 
     Returns
     -------
@@ -114,7 +118,10 @@ def fit_circles(
     ValueError
         On inconsistent shapes, offsets out of range or invalid parameters.
     """
-    xy = np.asarray(xy, dtype=np.float64)
+    xy = np.asarray(xy)
+    if xy.dtype not in (np.float32, np.float64):
+        xy = xy.astype(np.float64)
+    xy = np.ascontiguousarray(xy)
     offsets = np.asarray(offsets)
     z_m = np.asarray(z_m, dtype=np.float64)
     if xy.ndim != 2 or xy.shape[1] < 2:
@@ -150,6 +157,7 @@ def fit_circles(
     inliers = np.zeros(m, dtype=np.int64)
     _fit_circles(xy, offsets, ids, np.uint64(seed), float(band_m), int(iterations),
                  int(sample_cap), center, radius, inliers, float(sector_window_m))
+    center += np.asarray(origin, dtype=np.float64)
     counts = np.diff(offsets)
     ok = (np.isfinite(radius) & (inliers >= min_inliers)
           & (inliers >= min_inlier_fraction * counts))

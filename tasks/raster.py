@@ -585,19 +585,20 @@ def group_by_chunk(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 @ngjit
-def _cylindrical_finite(xyz, p, e1, e2, d, theta, z, r):  # pragma: no cover - compiled
+def _cylindrical_finite(xyz, o, p, e1, e2, d, theta, z, r):  # pragma: no cover - compiled
     # tasks.frame._to_cylindrical's arithmetic, term for term (the same bits), on the rows whose
-    # x is finite; returns how many
+    # x is finite, of the points o + float64(xyz) (o = 0 leaves float64 points as they are:
+    # x + 0.0 is x, and -0.0 + 0.0 = 0.0 gives the same v); returns how many
     z0 = p[2] / d[2]
     two_pi = 2.0 * np.pi
     n = 0
     for i in range(xyz.shape[0]):
-        x = xyz[i, 0]
+        x = np.float64(xyz[i, 0]) + o[0]
         if not np.isfinite(x):
             continue
         vx = x - p[0]
-        vy = xyz[i, 1] - p[1]
-        vz = xyz[i, 2] - p[2]
+        vy = (np.float64(xyz[i, 1]) + o[1]) - p[1]
+        vz = (np.float64(xyz[i, 2]) + o[2]) - p[2]
         a = vx * e1[0] + vy * e1[1] + vz * e1[2]
         b = vx * e2[0] + vy * e2[1] + vz * e2[2]
         t = np.arctan2(b, a)
@@ -612,8 +613,9 @@ def _cylindrical_finite(xyz, p, e1, e2, d, theta, z, r):  # pragma: no cover - c
     return n
 
 
-def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray,
-                                                                    np.ndarray]:
+def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray,
+                       origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                  np.ndarray]:
     """Map-frame coordinates of the points whose x is finite (missing returns dropped).
 
     Parameters
@@ -621,21 +623,33 @@ def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray) -> tuple[np.ndarray, n
     frame : AxisFrame
         The map frame (DESIGN.md section 4).
     xyz : ndarray
-        (..., 3) world points, metres; a point with a non-finite x is missing.
+        (..., 3) world points, metres, float64; or, with ``origin``, float32 (or float64)
+        metres from ``origin`` (the store's points, read as stored); a point with a non-finite
+        x is missing.
+    origin : (3,) array, optional
+        World metres the points are offsets from.
 
     Returns
     -------
     theta_rad, z_m, r_m : ndarray
         1-D float64, the finite points in input order; bit for bit
-        ``frame.to_cylindrical(xyz[finite])``.
+        ``frame.to_cylindrical(w[finite])`` of the world points w = ``origin + float64(xyz)``.
     """
-    flat = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64).reshape(-1, 3))
+    if origin is None:
+        flat = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64).reshape(-1, 3))
+        o = np.zeros(3)
+    else:
+        arr = np.asarray(xyz)
+        if arr.dtype not in (np.float32, np.float64):
+            arr = arr.astype(np.float64)
+        flat = np.ascontiguousarray(arr.reshape(-1, 3))
+        o = np.asarray(origin, dtype=np.float64).reshape(3)
     e1, e2, d = frame.basis()
     p = np.asarray(frame.point, dtype=np.float64)
     theta = np.empty(flat.shape[0])
     z = np.empty(flat.shape[0])
     r = np.empty(flat.shape[0])
-    n = int(_cylindrical_finite(flat, p, e1, e2, d, theta, z, r))
+    n = int(_cylindrical_finite(flat, o, p, e1, e2, d, theta, z, r))
     return theta[:n], z[:n], r[:n]
 
 

@@ -601,8 +601,9 @@ def _count_tokens(buf, line_start):  # pragma: no cover - compiled
 
 
 @ngjit
-def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb):  # pragma: no cover
-    """Parse ``n_lines`` point lines of ``n_values`` values each, to world coordinates.
+def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # pragma: no cover
+    """Parse ``n_lines`` point lines of ``n_values`` values each, to world coordinates; with
+    ``off`` of n_lines rows, also to float32 offsets from ``o``, and xyz then ``o + off``.
 
     Returns (lines parsed, code, line index, byte position, count): on error, ``line index`` is
     the 0-based line, ``byte position`` the start of the bad token (or line) and ``count`` the
@@ -617,6 +618,8 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb):  # pragma: n
     m10, m11, m12 = m[1, 0], m[1, 1], m[1, 2]
     m20, m21, m22 = m[2, 0], m[2, 1], m[2, 2]
     m30, m31, m32 = m[3, 0], m[3, 1], m[3, 2]
+    quantize = off.shape[0] == n_lines and n_lines > 0
+    o0, o1, o2 = o[0], o[1], o[2]
     for line in range(n_lines):
         if i >= n:
             return line, ERR_LINE_COUNT, line, i, 0
@@ -691,15 +694,32 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb):  # pragma: n
             xyz[line, 0] = np.nan
             xyz[line, 1] = np.nan
             xyz[line, 2] = np.nan
+            if quantize:
+                off[line, 0] = np.nan
+                off[line, 1] = np.nan
+                off[line, 2] = np.nan
             inten[line] = np.nan
             if n_values == 7:
                 rgb[line, 0] = 0
                 rgb[line, 1] = 0
                 rgb[line, 2] = 0
         else:
-            xyz[line, 0] = x * m00 + y * m10 + z * m20 + m30
-            xyz[line, 1] = x * m01 + y * m11 + z * m21 + m31
-            xyz[line, 2] = x * m02 + y * m12 + z * m22 + m32
+            wx = x * m00 + y * m10 + z * m20 + m30
+            wy = x * m01 + y * m11 + z * m21 + m31
+            wz = x * m02 + y * m12 + z * m22 + m32
+            if quantize:
+                fx = np.float32(wx - o0)
+                fy = np.float32(wy - o1)
+                fz = np.float32(wz - o2)
+                off[line, 0] = fx
+                off[line, 1] = fy
+                off[line, 2] = fz
+                wx = np.float64(fx) + o0
+                wy = np.float64(fy) + o1
+                wz = np.float64(fz) + o2
+            xyz[line, 0] = wx
+            xyz[line, 1] = wy
+            xyz[line, 2] = wz
             inten[line] = vals[3]
             if n_values == 7:
                 rgb[line, 0] = np.uint8(np.int64(vals[4] + 0.5))
@@ -720,10 +740,12 @@ class ParsedPoints:
     xyz: np.ndarray  #: (n, 3) float64 world metres, NaN for missing returns
     intensity: np.ndarray  #: (n,) float32, NaN for missing returns
     rgb: np.ndarray | None  #: (n, 3) uint8 with 7 values a line, else None
+    offsets: np.ndarray | None = None  #: (n, 3) float32 metres from ``origin``, when asked
 
 
 def parse_point_lines(
-    buf: np.ndarray, n_lines: int, n_values: int, matrix: np.ndarray
+    buf: np.ndarray, n_lines: int, n_values: int, matrix: np.ndarray,
+    origin: np.ndarray | None = None,
 ) -> ParsedPoints:
     """Parse exactly ``n_lines`` PTX point lines and map them to world coordinates.
 
@@ -737,6 +759,10 @@ def parse_point_lines(
         4 (x y z intensity) or 7 (x y z intensity r g b) values on every line.
     matrix : (4, 4) array
         Registration matrix: world = [x y z 1] . matrix (metres).
+    origin : (3,) array, optional
+        Also give each point as float32 metres from ``origin`` (``offsets``: the world point
+        minus ``origin`` in float64, rounded to float32), and ``xyz`` as those offsets make it
+        again (``origin + float64(offset)``), in the same pass.
 
     Returns
     -------
@@ -761,12 +787,16 @@ def parse_point_lines(
     xyz = np.empty((n_lines, 3), dtype=np.float64)
     inten = np.empty(n_lines, dtype=np.float32)
     rgb = np.empty((n_lines if n_values == 7 else 0, 3), dtype=np.uint8)
-    done, code, line, pos, count = _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb)
+    o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+    off = np.empty((0 if origin is None else n_lines, 3), dtype=np.float32)
+    done, code, line, pos, count = _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb,
+                                                      o, off)
     if code != OK:
         raise TextParseError(
             int(line), _point_message(buf, int(code), int(pos), int(count), n_values,
                                       n_lines, int(done)), int(code))
-    return ParsedPoints(xyz, inten, rgb if n_values == 7 else None)
+    return ParsedPoints(xyz, inten, rgb if n_values == 7 else None,
+                        None if origin is None else off)
 
 
 def _point_message(buf, code, pos, count, n_values, n_lines, done) -> str:

@@ -26,7 +26,7 @@ import numpy as np
 from pipeline.config import JobConfig
 from pipeline.runner import Runner
 from storage.errors import FurnaceError
-from storage.store import FurnaceStore
+from storage.store import FurnaceStore, from_stored
 from tasks.axis import fit_axis
 from tasks.circles import fit_circles
 from tasks.frame import AxisFrame
@@ -77,13 +77,16 @@ def circles_task(group: PlaneGroup, store_url: str, params: dict[str, Any], seed
     are read once for both."""
     store = FurnaceStore.open(store_url)
     lay = store.section_layout()
-    xyz, _plane, _scan = store.read_sections(group.start, group.stop)
+    # the stored float32 offsets as they are (converting 0.5 M points to float64 world
+    # metres and copying out x, y cost a third of the fits); each plane is fitted relative
+    # to its own mean point
+    offsets, origin = store.read_section_offsets(group.start, group.stop)
     local = lay.offsets[group.p0:group.p1 + 1] - group.start
     z = lay.plane_z()[group.p0:group.p1]
-    fits = fit_circles(np.ascontiguousarray(xyz[:, :2]), local, z, seed=seed,
+    fits = fit_circles(offsets, local, z, seed=seed, origin=origin[:2],
                        plane_ids=np.arange(group.p0, group.p1, dtype=np.int64), **params)
     first = (-group.start) % stride
-    return fits, np.ascontiguousarray(xyz[first::stride])
+    return fits, from_stored(offsets[first::stride], origin)
 
 
 def method_params(method: str, p: Any) -> dict[str, Any]:

@@ -30,7 +30,7 @@ from pipeline.runner import Runner
 from pipeline.stages.sections import TileJob, stage_tile
 from storage.errors import PTXFormatError
 from storage.ptx import ScanHeader, index_ptx, read_columns
-from storage.store import FurnaceStore
+from storage.store import FurnaceStore, point_origin
 from tasks.slicing import tile_block_range
 
 STAGE = "ingest"
@@ -104,7 +104,7 @@ def create_point_arrays(store: FurnaceStore, plans: list[ScanPlan]) -> None:
         h = p.header
         store.create_points(
             p.k, columns=h.columns, rows=h.rows, chunk_columns=h.chunk_columns,
-            has_rgb=h.n_values == 7,
+            has_rgb=h.n_values == 7, origin=point_origin(h.matrix_array()),
             attrs={
                 "source": h.path, "scan_index": h.index, "columns": h.columns, "rows": h.rows,
                 "scanner_position": list(h.scanner_position),
@@ -132,21 +132,27 @@ def ingest_chunk(job: ChunkJob, store_url: str, slicing: Slicing | None) -> Inge
     plan, chunk = job.plan, job.chunk
     h = plan.header
     c0, c1 = h.chunk_columns_range(chunk)
+    origin = point_origin(h.matrix_array())
     try:
-        data = read_columns(h, job.lo, job.hi, job.start_byte, job.stop_byte)
+        # the points as the store keeps them (float32 offsets from the scan's origin), and in
+        # world metres as those make them again: a tile sliced here and one sliced from
+        # points/ agree bit for bit
+        data = read_columns(h, job.lo, job.hi, job.start_byte, job.stop_byte, origin)
     except PTXFormatError as exc:
         raise PTXFormatError(exc.path, exc.line, f"{exc.message} (stage ingest: scan {plan.k}, "
                              f"chunk {chunk}, columns {c0}-{c1 - 1})") from None
     own = slice(c0 - job.lo, c1 - job.lo)
-    xyz = data.xyz[own]
+    stored = data.offsets
+    assert stored is not None
     store = FurnaceStore.open(store_url, mode="r+")
-    store.write_points(plan.k, c0, xyz, data.intensity[own],
+    store.write_points(plan.k, c0, stored[own], data.intensity[own],
                        None if data.rgb is None else data.rgb[own])
     if slicing is not None:
         stage_tile(store, TileJob(plan.k, chunk, c0, c1, h.columns), data.xyz, job.lo,
                    slicing.interval_m, slicing.jump_factor)
-    missing = int(np.isnan(xyz[..., 0]).sum())
-    result = IngestResult(plan.k, chunk, int(xyz.shape[0] * xyz.shape[1]) - missing, missing)
+    missing = int(np.isnan(stored[own][..., 0]).sum())
+    n_own = (c1 - c0) * h.rows
+    result = IngestResult(plan.k, chunk, n_own - missing, missing)
     store.mark_task_done(STAGE, job.key, {"points": result.points, "missing": result.missing})
     return result
 

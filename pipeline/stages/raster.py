@@ -153,9 +153,9 @@ def bin_tile(job: BinJob, store_url: str, references: dict[str, dict[str, Any]],
     """Stage one point tile by band: its points' pixels (read and taken to the map frame once)
     and each method's differences; returns the band counts."""
     store = FurnaceStore.open(store_url, mode="r+")
-    xyz = store.read_xyz(job.k, job.c0, job.c1)
-    theta, z, r = cylindrical_finite(AxisFrame.from_dict(axis), xyz)
-    del xyz
+    offsets, origin = store.read_point_offsets(job.k, job.c0, job.c1)
+    theta, z, r = cylindrical_finite(AxisFrame.from_dict(axis), offsets, np.asarray(origin))
+    del offsets
     order = band_order(theta, z, grid=plan.grid, band_cols=plan.band_cols)
     arrays: dict[str, np.ndarray] = {"pixel": order.pixel}
     for method, params in references.items():

@@ -195,6 +195,14 @@ def write_output_chunk(item: tuple[int, list[Piece]], store_url: str, chunk_poin
     return n
 
 
+def sections_origin(store: FurnaceStore) -> tuple[float, float, float]:
+    """The origin of the stored section points: the mean of the scans' origins (inside the
+    furnace), to the millimetre."""
+    origins = [store.point_origin(k) for k in range(store.scan_count())]
+    o = np.round(np.mean(origins, axis=0), 3) if origins else np.zeros(3)
+    return (float(o[0]), float(o[1]), float(o[2]))
+
+
 @dataclass(frozen=True, slots=True)
 class SectionSummary:
     n_points: int
@@ -216,7 +224,7 @@ def run_sections(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> Section
     n_points = int(offsets[-1])
     if "arrays" not in done:
         store.create_sections(n_points, offsets, interval_m=cfg.sections.interval_m, k0=k0,
-                              chunk_points=cfg.sections.chunk_points)
+                              chunk_points=cfg.sections.chunk_points, origin=sections_origin(store))
         store.mark_task_done(STAGE, "arrays", {"n_points": n_points})
     chunk = store.section_chunk_points()
     plan = split_pieces(pieces, chunk, n_points)

@@ -52,6 +52,30 @@ def test_points_are_the_scans_in_world_coordinates(furnace_job):
     assert on_wall.mean() > 0.6
 
 
+def test_points_are_stored_as_float32_offsets_within_2_um_of_the_text(furnace_job):
+    from storage.ptx import index_ptx, read_scan
+    from storage.store import point_origin
+
+    files, cfg, _ = furnace_job
+    store = FurnaceStore.open(cfg.store)
+    header = index_ptx(cfg.scans[0], 1)[0]
+    parsed = read_scan(header).xyz
+    origin = store.point_origin(0)
+    assert origin == point_origin(header.matrix_array())
+    raw = store.scan_group(0)["xyz"]
+    assert raw.dtype == np.float32
+    back = store.read_xyz(0, 0, store.scan_shape(0)[0])
+    assert back.dtype == np.float64 and back.shape == parsed.shape
+    np.testing.assert_array_equal(np.isnan(back), np.isnan(parsed))
+    ok = np.isfinite(parsed)
+    assert ok.mean() > 0.5
+    err = np.abs(back[ok] - parsed[ok])
+    assert err.max() <= 2e-6
+    # the offsets are what float32 makes of the parsed points, no coarser
+    np.testing.assert_array_equal(np.asarray(raw[:])[ok],
+                                  (parsed - np.asarray(origin))[ok].astype(np.float32))
+
+
 def test_sections_are_csr_by_plane(furnace_job):
     _files, cfg, _ = furnace_job
     store = FurnaceStore.open(cfg.store)
@@ -131,6 +155,20 @@ def test_rerun_resumes_and_changed_parameters_are_refused(furnace_job):
     changed = cfg.replace(sections=cfg.sections.__class__(interval_m=0.1))
     with Runner("sync") as runner, pytest.raises(StoreError, match="another job"):
         run_job(changed, runner)
+
+
+def test_a_store_of_an_older_format_is_not_resumed(furnace_job, tmp_path):
+    import shutil
+
+    from storage.errors import StoreError
+
+    _files, cfg, _ = furnace_job
+    old = cfg.replace(store=str(tmp_path / "old.zarr"))
+    shutil.copytree(cfg.store, old.store)
+    store = FurnaceStore.open(old.store, mode="r+")
+    store.set_attrs(format_version=1)  # float64 world points, read as offsets they'd be wrong
+    with Runner("sync") as runner, pytest.raises(StoreError, match="format 1.*--force"):
+        run_job(old, runner)
 
 
 def test_evaluate_scores_patches_and_regions_against_the_truth(furnace_job):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from storage.errors import StoreError
-from storage.store import FurnaceStore, _inner_chunk
+from storage.store import FurnaceStore, _inner_chunk, from_stored, to_stored
 
 
 @pytest.fixture(params=["local", "memory"])
@@ -89,10 +89,11 @@ def test_sections_written_by_units_of_small_chunks_read_any_range(store):
     rng = np.random.default_rng(4)
     n, chunk = 600_001, 560_000           # units of 560 000 points, Zarr chunks of 140 000
     offsets = np.array([0, 100_000, n], dtype=np.int64)
-    store.create_sections(n, offsets, interval_m=0.05, k0=3, chunk_points=chunk)
+    origin = (100.0, -20.5, 3.25)  # a site frame away from 0: float32 offsets keep 2 um
+    store.create_sections(n, offsets, interval_m=0.05, k0=3, chunk_points=chunk, origin=origin)
     assert store.section_chunk_points() == chunk
     assert store.section_array_chunk() == 140_000
-    xyz = rng.normal(size=(n, 3))
+    xyz = np.asarray(origin) + rng.normal(scale=8.0, size=(n, 3))
     plane = (np.arange(n) >= 100_000).astype(np.int32)
     scan = rng.integers(0, 12, n).astype(np.int16)
     for start in range(0, n, chunk):
@@ -102,7 +103,9 @@ def test_sections_written_by_units_of_small_chunks_read_any_range(store):
     assert lay.n_points == n and lay.k0 == 3
     for a, b in [(0, n), (559_999, 560_001), (70_000, 250_000), (n - 1, n)]:
         gx, gp, gs = store.read_sections(a, b)
-        np.testing.assert_array_equal(gx, xyz[a:b])
+        assert gx.dtype == np.float64
+        np.testing.assert_array_equal(gx, from_stored(to_stored(xyz[a:b], origin), origin))
+        assert np.abs(gx - xyz[a:b]).max() <= 2e-6
         np.testing.assert_array_equal(gp, plane[a:b])
         np.testing.assert_array_equal(gs, scan[a:b])
 

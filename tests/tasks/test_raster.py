@@ -379,6 +379,19 @@ def test_cylindrical_finite_is_to_cylindrical_of_the_finite_points_bit_for_bit()
     for got, want in ((theta, t0), (z, z0), (r, r0)):
         assert got.tobytes() == want.tobytes()
     assert np.all((theta >= 0) & (theta < 2 * np.pi))
+    # the store's points as they are kept: float32 offsets from an origin, the same bits as
+    # their world points made in float64 first
+    origin = np.array([500_120.0, 6_200_450.0, 10.0])
+    offsets = (xyz - origin).astype(np.float32)
+    offsets[2, 2, 0] = -0.0
+    world = offsets.astype(np.float64) + origin
+    theta, z, r = cylindrical_finite(frame, offsets, origin)
+    flat = world.reshape(-1, 3)
+    keep = np.isfinite(flat[:, 0])
+    t0, z0, r0 = frame.to_cylindrical(flat[keep])
+    assert theta.size == keep.sum() > 0
+    for got, want in ((theta, t0), (z, z0), (r, r0)):
+        assert got.tobytes() == want.tobytes()
 
 
 def naive_bins(theta, z, diff, grid, band_cols, threshold):

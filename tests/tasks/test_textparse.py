@@ -264,6 +264,15 @@ def test_point_lines_match_a_naive_parser(case, seed: int) -> None:
         np.testing.assert_array_equal(got.rgb, rgb)
     else:
         assert got.rgb is None
+    assert got.offsets is None
+    # the store's form, in the same pass: float32 offsets from an origin near the points, and
+    # the world points those offsets make again
+    origin = m[3, :3] + rng.uniform(-50, 50, 3)
+    off = parse_point_lines(_buf(text), n, n_values, m, origin)
+    assert off.offsets is not None and off.offsets.dtype == np.float32
+    np.testing.assert_array_equal(off.offsets, (got.xyz - origin).astype(np.float32))
+    np.testing.assert_array_equal(off.xyz, off.offsets.astype(np.float64) + origin)
+    np.testing.assert_array_equal(off.intensity, got.intensity)
 
 
 def test_world_transform_in_float64() -> None:

@@ -75,6 +75,10 @@ def from_stored(offsets: np.ndarray, origin: Sequence[float]) -> np.ndarray:
     return np.add(offsets, np.asarray(origin, dtype=np.float64), dtype=np.float64)
 
 
+#: the bulk arrays' chunks are written whatever they hold: Zarr's check for a chunk of nothing
+#: but the fill value (to leave it out) is one more pass over every chunk (8 of 37 ms writing a
+#: 20 MB chunk of points); a chunk of missing returns written as NaN reads as one left out
+DENSE = {"write_empty_chunks": True}
 #: largest Zarr chunk of the sections arrays, points (a task writes several)
 SECTION_READ_POINTS = 262144
 
@@ -244,18 +248,21 @@ class FurnaceStore:
             **dict(attrs), "origin": [float(v) for v in origin]})
         g.create_array(
             "xyz", shape=(columns, rows, 3), chunks=(chunk_columns, rows, 3), dtype=POINT_DTYPE,
-            fill_value=np.nan, compressors=BULK_CODECS, dimension_names=("column", "row", "xyz"),
+            fill_value=np.nan, compressors=BULK_CODECS, config=DENSE,
+            dimension_names=("column", "row", "xyz"),
             overwrite=True,
         )
         g.create_array(
             "intensity", shape=(columns, rows), chunks=(chunk_columns, rows), dtype="f4",
-            fill_value=np.nan, compressors=BULK_CODECS, dimension_names=("column", "row"),
+            fill_value=np.nan, compressors=BULK_CODECS, config=DENSE,
+            dimension_names=("column", "row"),
             overwrite=True,
         )
         if has_rgb:
             g.create_array(
                 "rgb", shape=(columns, rows, 3), chunks=(chunk_columns, rows, 3), dtype="u1",
-                fill_value=0, compressors=BULK_CODECS, dimension_names=("column", "row", "rgb"),
+                fill_value=0, compressors=BULK_CODECS, config=DENSE,
+                dimension_names=("column", "row", "rgb"),
                 overwrite=True,
             )
 
@@ -329,11 +336,11 @@ class FurnaceStore:
         # small chunks measured no faster to read and slower to write)
         inner = _inner_chunk(chunk, SECTION_READ_POINTS)
         g.create_array("xyz", shape=(n_points, 3), chunks=(inner, 3), dtype=POINT_DTYPE,
-                       compressors=BULK_CODECS, dimension_names=("point", "xyz"))
+                       compressors=BULK_CODECS, config=DENSE, dimension_names=("point", "xyz"))
         g.create_array("plane", shape=(n_points,), chunks=(inner,), dtype="i4",
-                       compressors=BULK_CODECS, dimension_names=("point",))
+                       compressors=BULK_CODECS, config=DENSE, dimension_names=("point",))
         g.create_array("scan", shape=(n_points,), chunks=(inner,), dtype="i2",
-                       compressors=BULK_CODECS, dimension_names=("point",))
+                       compressors=BULK_CODECS, config=DENSE, dimension_names=("point",))
         off = g.create_array("offsets", shape=offsets.shape, chunks=offsets.shape, dtype="i8",
                              dimension_names=("plane_edge",))
         off[:] = offsets

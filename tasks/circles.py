@@ -5,9 +5,11 @@ section (paper section 2.1):
 
 1. **RANSAC.** A deterministic subsample of at most ``sample_cap`` points of the plane (every
    ``n / sample_cap``-th point, so the whole plane is spread over it) is scored against
-   ``iterations`` circles through 3 random subsample points; a point is an inlier when its distance
-   to the circle differs from the radius by at most ``band_m``. The circle with the most inliers
-   wins (the first one on ties).
+   up to ``iterations`` circles through 3 random subsample points; a point is an inlier when its
+   distance to the circle differs from the radius by at most ``band_m``. The circle with the most
+   inliers wins (the first one on ties). The hypotheses stop early once, at the best circle's
+   inlier fraction w, one of them would have been three inliers with probability 1 - 1e-6
+   (N = log(1e-6) / log(1 - w^3), at least 32).
 2. **Refinement** on *all* points of the plane: the inliers of the RANSAC circle get an algebraic
    (Kasa) fit, then a geometric least-squares fit (Gauss-Newton on the distances to the circle);
    the inliers are selected again about the new circle and the geometric fit repeated until the
@@ -47,6 +49,11 @@ _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _REFINE_ROUNDS = 6
 _GN_ITERATIONS = 30
+#: RANSAC stops once a sample of three inliers of the best circle so far has been drawn with
+#: this probability (Fischler and Bolles' rule; at least ``_MIN_ITERATIONS`` hypotheses): with
+#: 90 % inliers, as most planes of a furnace have, 32 hypotheses instead of 256
+_MISS = 1e-6
+_MIN_ITERATIONS = 32
 
 
 @dataclass(frozen=True, slots=True)
@@ -341,6 +348,22 @@ def _geometric(x, y, cx, cy, r):  # pragma: no cover - compiled
 
 
 @ngjit
+def _needed_iterations(best, m, iterations):  # pragma: no cover - compiled
+    """Hypotheses enough to have drawn, with probability ``1 - _MISS``, one sample of three
+    inliers of a circle with ``best`` of the ``m`` points (at least ``_MIN_ITERATIONS``, at
+    most ``iterations``)."""
+    w = best / m
+    good = w * w * w
+    if good >= 1.0:
+        need = _MIN_ITERATIONS
+    elif good <= 0.0:
+        need = iterations
+    else:
+        need = int(np.ceil(np.log(_MISS) / np.log(1.0 - good)))
+    return min(max(need, _MIN_ITERATIONS), iterations)
+
+
+@ngjit
 def _fit_plane(x, y, sx, sy, ix, iy, plane_id, seed, band, iterations,
                sample_cap):  # pragma: no cover - compiled
     """RANSAC then refinement of one plane; (cx, cy, r, inliers) in the coordinates of x, y.
@@ -362,7 +385,10 @@ def _fit_plane(x, y, sx, sy, ix, iy, plane_id, seed, band, iterations,
     bcx = np.nan
     bcy = np.nan
     br = np.nan
-    for _ in range(iterations):
+    need = iterations
+    it = 0
+    while it < need:
+        it += 1
         state, a = _splitmix64(state)
         state, b = _splitmix64(state)
         state, c = _splitmix64(state)
@@ -380,6 +406,7 @@ def _fit_plane(x, y, sx, sy, ix, iy, plane_id, seed, band, iterations,
             bcx = cx
             bcy = cy
             br = r
+            need = _needed_iterations(best, m, iterations)
     if best < 3:
         return np.nan, np.nan, np.nan, 0
     # refinement on all points: Kasa, then geometric fits until the inlier set settles
@@ -402,7 +429,11 @@ def _fit_plane(x, y, sx, sy, ix, iy, plane_id, seed, band, iterations,
 
 _SECTORS = 36
 _SECTOR_ROUNDS = 6
-_SECTOR_POINTS = 8192
+#: points of a plane the sector refinement uses at most (every k-th): ~110 a sector for its
+#: median. On the 20 M point furnace (457 planes) 4096 instead of 8192 moved the plane centres
+#: 0.24 mm at the 95th percentile, left their distance to the true axis as it was (RMS 6.11 ->
+#: 6.13 mm, median 0.89 -> 0.85 mm) and halved the refinement (0.31 -> 0.16 s)
+_SECTOR_POINTS = 4096
 
 
 #: tangents of the sector borders inside a quadrant (the sectors are 10 degrees; 9 a quadrant)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -180,7 +182,9 @@ def naive_fit_plane(x: np.ndarray, y: np.ndarray, plane_id: int, seed: int, band
     _, a = _splitmix(seed)
     state = a ^ ((plane_id * _GOLDEN) & _M64)
     best, best_c = -1, None
-    for _ in range(iterations):
+    need, it = iterations, 0
+    while it < need:
+        it += 1
         idx = []
         for _ in range(3):
             state, v = _splitmix(state)
@@ -199,6 +203,10 @@ def naive_fit_plane(x: np.ndarray, y: np.ndarray, plane_id: int, seed: int, band
         count = int(_inside(sx, sy, c, band).sum())
         if count > best:
             best, best_c = count, c
+            # enough hypotheses to have drawn three inliers with probability 1 - 1e-6
+            w3 = (best / m) ** 3
+            need = 32 if w3 >= 1 else math.ceil(math.log(1e-6) / math.log(1 - w3))
+            need = min(max(need, 32), iterations)
     sel = _inside(x, y, best_c, band)
     c = _naive_kasa(x[sel], y[sel])
     sel = _inside(x, y, c, band)
@@ -212,7 +220,8 @@ def naive_fit_plane(x: np.ndarray, y: np.ndarray, plane_id: int, seed: int, band
     return c[0], c[1], c[2], count
 
 
-@pytest.mark.parametrize(("n", "cap", "iterations"), [(301, 97, 40), (150, 4096, 25)])
+@pytest.mark.parametrize(("n", "cap", "iterations"),
+                         [(301, 97, 40), (150, 4096, 25), (3000, 1024, 256)])
 def test_kernel_matches_naive(n: int, cap: int, iterations: int) -> None:
     rng = np.random.default_rng(8)
     pts = [wall_plane(rng, n, 3.0, -2.0, 4.0), wall_plane(rng, n + 13, 0.5, 0.2, 2.5)]

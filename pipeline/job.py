@@ -114,10 +114,12 @@ def run_job(
     runner.tasks = 0
     summary = JobSummary(store=cfg.store)
     wanted = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
-    # a stage whose last tasks still run while the next stage starts (the raster stage's
+    # a stage whose last tasks still run while the next stages start (the sections stage's
+    # writes, which nothing later reads, beside the fit and raster stages; the raster stage's
     # pyramid and quicklook tasks beside the regions): it is marked complete, before any later
     # stage, once they are done
     unfinished: list[tuple[str, dict[str, Any], Finishing]] = []
+    writes = None  # the sections stage's, when it ran in this call
     try:
         for stage in wanted:
             if store.is_complete(stage):
@@ -138,12 +140,14 @@ def run_job(
                         "missing": sum(r.missing for r in results),
                         "grid_points": sum(r.points + r.missing for r in results)}
             elif stage == "sections":
-                s = sections_stage.run_sections(cfg, store, runner)
+                # its writes run beside the fit stage's circle fits (sections_stage.Writes)
+                s, writes = sections_stage.start_sections(cfg, store, runner)
+                tail = writes
                 info = {"section_points": s.n_points, "planes": s.n_planes}
             elif stage == "fit":
                 from pipeline.stages import fit as fit_stage
 
-                info = fit_stage.run_fit(cfg, store, runner)
+                info = fit_stage.run_fit(cfg, store, runner, staged=writes)
             elif stage == "raster":
                 from pipeline.stages import raster as raster_stage
 
@@ -154,10 +158,11 @@ def run_job(
                 info = regions_stage.run_regions(cfg, store, runner)
             else:  # pragma: no cover - STAGES is closed
                 raise AssertionError(stage)
-            if tail is not None and stage != wanted[-1]:
-                # its time stops here: its last tasks run in the next stage's time
+            if stage != wanted[-1] and (tail is not None or unfinished):
+                # its time stops here: its last tasks run in the next stage's time; a stage
+                # done while an earlier one still finishes is marked complete after it
                 summary.times_s[stage] = time.perf_counter() - t0
-                unfinished.append((stage, info, tail))
+                unfinished.append((stage, info, tail or _DONE))
                 continue
             if tail is not None:
                 tail.wait()
@@ -178,6 +183,19 @@ def run_job(
     store.set_attrs(content_version=uuid.uuid4().hex[:12])
     summary.stats["dask_tasks"] = runner.tasks
     return summary
+
+
+class _Done:
+    """The tail of a stage with nothing left running (:class:`pipeline.runner.Finishing`)."""
+
+    def wait(self) -> None:
+        pass
+
+    def cancel(self) -> None:
+        pass
+
+
+_DONE = _Done()
 
 
 def _complete(store: FurnaceStore, summary: JobSummary, stage: str, info: dict[str, Any]) -> None:

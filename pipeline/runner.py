@@ -152,15 +152,16 @@ class Runner:
         return self.submit(label, fn, items, *args, **kwargs).result()
 
     def submit(self, label: str, fn: Callable[..., Any], items: Sequence[Any],
-               *args: Any, **kwargs: Any) -> Pending:
+               *args: Any, priority: int = 0, **kwargs: Any) -> Pending:
         """Start ``fn(item, *args, **kwargs)`` for every item and return at once.
 
         On a cluster the driver can go on (plan the next tasks, write metadata) while the
         tasks run; :meth:`Pending.extend` adds items as they become known, and
         :meth:`Pending.completed` / :meth:`Pending.result` wait. On the local schedulers the
-        tasks run here and now, before ``submit`` returns.
+        tasks run here and now, before ``submit`` returns. A cluster runs tasks of a higher
+        ``priority`` first, among those ready (Dask's task priority).
         """
-        return Pending(self, label, fn, list(items), args, kwargs)
+        return Pending(self, label, fn, list(items), args, kwargs, priority=priority)
 
     @contextlib.contextmanager
     def _stage(self, label: str, total: int) -> Iterator[Callable[[], None]]:
@@ -188,8 +189,9 @@ class Pending:
     """
 
     def __init__(self, runner: Runner, label: str, fn: Callable[..., Any], items: list[Any],
-                 args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+                 args: tuple[Any, ...], kwargs: dict[str, Any], *, priority: int = 0) -> None:
         self.runner = runner
+        self.priority = priority
         self.label = label
         self.fn = fn
         self.args = args
@@ -234,7 +236,7 @@ class Pending:
         first = len(self._futures)
         n = len(items)
         self._futures += r.client.map(
-            self._bound, items, pure=False, retries=0,
+            self._bound, items, pure=False, retries=0, priority=self.priority,
             key=[f"{self.label}-{self._token}-{first + i}" for i in range(n)])
 
     def completed(self) -> Iterator[tuple[int, Any]]:

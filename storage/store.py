@@ -370,6 +370,10 @@ class FurnaceStore:
         g["plane"][start:stop] = plane
         g["scan"][start:stop] = scan
 
+    def section_origin(self) -> tuple[float, ...]:
+        """The world origin of the stored section points."""
+        return tuple(float(v) for v in self.root["sections"].attrs["origin"])
+
     def read_section_offsets(self, start: int, stop: int) -> tuple[np.ndarray, tuple[float, ...]]:
         """Section points [start, stop) as stored (float32 offsets, (n, 3)) and their origin:
         for readers that work relative to a point of their own anyway (the circle fits)."""

@@ -25,8 +25,9 @@ import numpy as np
 
 from pipeline.config import JobConfig
 from pipeline.runner import Runner
+from pipeline.stages.sections import Piece, Writes, gather_rows
 from storage.errors import FurnaceError
-from storage.store import FurnaceStore, from_stored
+from storage.store import FurnaceStore, from_stored, to_stored
 from tasks.axis import fit_axis
 from tasks.circles import fit_circles
 from tasks.frame import AxisFrame
@@ -76,11 +77,29 @@ def circles_task(group: PlaneGroup, store_url: str, params: dict[str, Any], seed
     index, world coordinates), the sample every surface fit sees, so the sections
     are read once for both."""
     store = FurnaceStore.open(store_url)
-    lay = store.section_layout()
     # the stored float32 offsets as they are (converting 0.5 M points to float64 world
     # metres and copying out x, y cost a third of the fits); each plane is fitted relative
     # to its own mean point
     offsets, origin = store.read_section_offsets(group.start, group.stop)
+    return _fit_group(group, store, offsets, origin, params, seed, stride)
+
+
+def circles_task_staged(item: tuple[PlaneGroup, list[Piece]], store_url: str,
+                        params: dict[str, Any], seed: int,
+                        stride: int) -> tuple[Any, np.ndarray]:
+    """:func:`circles_task` on the group's rows gathered from the sections stage's staged
+    tiles while that stage writes them (the same float32 offsets, so the same fits)."""
+    group, pieces = item
+    store = FurnaceStore.open(store_url)
+    origin = store.section_origin()
+    xyz = gather_rows(store, pieces, group.start, group.stop - group.start)
+    return _fit_group(group, store, to_stored(xyz, origin), origin, params, seed, stride)
+
+
+def _fit_group(group: PlaneGroup, store: FurnaceStore, offsets: np.ndarray,
+               origin: tuple[float, ...], params: dict[str, Any], seed: int,
+               stride: int) -> tuple[Any, np.ndarray]:
+    lay = store.section_layout()
     local = lay.offsets[group.p0:group.p1 + 1] - group.start
     z = lay.plane_z()[group.p0:group.p1]
     fits = fit_circles(offsets, local, z, seed=seed, origin=origin[:2],
@@ -107,7 +126,10 @@ def fit_reference(method: str, sample: tuple[np.ndarray, np.ndarray, np.ndarray]
     return surface_class(method).fit(*sample, segments, **method_params(method, params)).to_params()
 
 
-def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, Any]:
+def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
+            staged: Writes | None = None) -> dict[str, Any]:
+    """The stage; ``staged``: the sections stage's writes, not yet done (a fresh run), whose
+    staged tiles the circle tasks read, started once the circle tasks are."""
     lay = store.section_layout()
     if lay.n_points == 0:
         raise FurnaceError(f"{store.url}: the scans gave no section points (is the wall in "
@@ -118,8 +140,16 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, An
     params = {"band_m": c.band_m, "iterations": c.iterations, "min_inliers": c.min_inliers,
               "min_inlier_fraction": c.min_inlier_fraction}
     stride = max(1, math.ceil(lay.n_points / SAMPLE_POINTS))
-    circles = runner.submit("circles", circles_task, groups, store.url, params, cfg.seed, stride)
+    if staged is None:
+        circles = runner.submit("circles", circles_task, groups, store.url, params, cfg.seed,
+                                stride)
+    else:
+        circles = runner.submit("circles", circles_task_staged,
+                                [(g, staged.pieces_of(g.start, g.stop)) for g in groups],
+                                store.url, params, cfg.seed, stride)
     try:
+        if staged is not None:
+            staged.start()
         # imported here, while the circle tasks run, not at the top: the workers import this
         # module for circles_task, and scipy.optimize (the profile's fits) cost each of them
         # ~0.4 s of a cold run's circle fits, the driver as much with the workers waiting

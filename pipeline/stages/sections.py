@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.config import JobConfig
 from pipeline.plancheck import check_disjoint
-from pipeline.runner import Runner
+from pipeline.runner import Pending, Runner
 from storage.store import FurnaceStore
 from tasks.slicing import slice_grid, sort_by_plane, tile_block_range
 
@@ -167,16 +167,11 @@ def split_pieces(pieces: list[Piece], chunk_points: int, n_points: int) -> list[
     return out
 
 
-def write_output_chunk(item: tuple[int, list[Piece]], store_url: str, chunk_points: int) -> int:
-    """Gather one output chunk of the CSR arrays from the staged tiles and write it."""
-    start, pieces = item
-    store = FurnaceStore.open(store_url, mode="r+")
-    n_total = store.section_layout().n_points
-    n = min(chunk_points, n_total - start)
+def gather_rows(store: FurnaceStore, pieces: list[Piece], start: int, n: int) -> np.ndarray:
+    """Rows [start, start + n) of the CSR points (float64 world metres) from the staged tiles;
+    ``pieces`` are the pieces of exactly those rows."""
     xyz = np.empty((n, 3), dtype=np.float64)
-    plane = np.empty(n, dtype=np.int32)
-    scan = np.empty(n, dtype=np.int16)
-    # one read per staged tile: its pieces in this chunk are consecutive planes, so they lie
+    # one read per staged tile: its pieces in these rows are consecutive planes, so they lie
     # in one short range of its plane-sorted arrays
     by_key: dict[str, list[Piece]] = {}
     for p in pieces:
@@ -188,8 +183,22 @@ def write_output_chunk(item: tuple[int, list[Piece]], store_url: str, chunk_poin
         for p in ps:
             a = p.dst - start
             xyz[a:a + p.n] = rows[p.src - lo:p.src - lo + p.n]
-            plane[a:a + p.n] = p.plane
-            scan[a:a + p.n] = p.scan
+    return xyz
+
+
+def write_output_chunk(item: tuple[int, list[Piece]], store_url: str, chunk_points: int) -> int:
+    """Gather one output chunk of the CSR arrays from the staged tiles and write it."""
+    start, pieces = item
+    store = FurnaceStore.open(store_url, mode="r+")
+    n_total = store.section_layout().n_points
+    n = min(chunk_points, n_total - start)
+    xyz = gather_rows(store, pieces, start, n)
+    plane = np.empty(n, dtype=np.int32)
+    scan = np.empty(n, dtype=np.int16)
+    for p in pieces:
+        a = p.dst - start
+        plane[a:a + p.n] = p.plane
+        scan[a:a + p.n] = p.scan
     store.write_sections(start, xyz, plane, scan)
     store.mark_task_done(STAGE, f"out-{start}", {"n": n})
     return n
@@ -211,7 +220,55 @@ class SectionSummary:
     grid_points: int
 
 
+class Writes:
+    """The stage's output chunks, written beside the next stages: the fit stage's circle
+    fits read the same rows from the staged tiles (``pieces``), and nothing later reads
+    ``sections/``. ``start`` submits the writes at the lowest priority, so that a worker
+    writes only when no other task is ready (while the driver fits the axis, segments and
+    surfaces, at the stage borders); ``wait`` (and ``cancel``) as
+    :class:`pipeline.runner.Pending`'s, and once every chunk is written the staged tiles are
+    removed."""
+
+    def __init__(self, runner: Runner, store: FurnaceStore, outputs: list[tuple[int, list[Piece]]],
+                 chunk: int, pieces: list[Piece]) -> None:
+        self.runner = runner
+        self.store = store
+        self.outputs = outputs
+        self.chunk = chunk
+        self.pieces = pieces
+        self._pending: Pending | None = None
+
+    def start(self) -> None:
+        if self._pending is None:
+            self._pending = self.runner.submit("sections", write_output_chunk, self.outputs,
+                                               self.store.url, self.chunk, priority=-1)
+
+    def wait(self) -> None:
+        self.start()
+        assert self._pending is not None
+        self._pending.wait()
+        self.store.remove_staging("sections")
+
+    def cancel(self) -> None:
+        if self._pending is not None:
+            self._pending.cancel()
+
+    def pieces_of(self, start: int, stop: int) -> list[Piece]:
+        """The pieces of CSR rows [start, stop), which must be whole planes."""
+        return [p for p in self.pieces if start <= p.dst < stop]
+
+
 def run_sections(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> SectionSummary:
+    """The whole stage (``start_sections`` and its writes)."""
+    summary, writes = start_sections(cfg, store, runner)
+    writes.wait()
+    return summary
+
+
+def start_sections(cfg: JobConfig, store: FurnaceStore,
+                   runner: Runner) -> tuple[SectionSummary, Writes]:
+    """Slice what the ingest stage did not, lay out and create the CSR arrays; returns the
+    stage's numbers and its output writes, not yet started (:class:`Writes`)."""
     jobs = plan_tiles(store)
     done = store.done_tasks(STAGE)
     have = staged_tiles(store, jobs, done)
@@ -231,7 +288,6 @@ def run_sections(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> Section
     check_disjoint("sections", [((a,), (min(a + chunk, n_points),)) for a, _ in plan],
                    (store.section_array_chunk(),), (max(n_points, 1),))
     outputs = [it for it in plan if f"out-{it[0]}" not in done]
-    runner.map("sections", write_output_chunk, outputs, store.url, chunk)
-    store.remove_staging("sections")
-    return SectionSummary(n_points, int(offsets.size - 1), k0,
-                          int(sum(r.grid_points for r in results)))
+    summary = SectionSummary(n_points, int(offsets.size - 1), k0,
+                             int(sum(r.grid_points for r in results)))
+    return summary, Writes(runner, store, outputs, chunk, pieces)

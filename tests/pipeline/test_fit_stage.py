@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -92,3 +93,25 @@ def test_the_workers_circle_tasks_do_not_import_the_profile_fits():
     code = ("import sys, pipeline.stages.fit; "
             "sys.exit(int('scipy.optimize' in sys.modules or 'tasks.segments' in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+
+
+@pytest.mark.parametrize("scheduler", ["sync", "threads"])
+def test_circles_from_the_staged_tiles_are_those_from_the_sections_arrays(paper_job, tmp_path,
+                                                                          scheduler):
+    """A fresh run fits the circles from the sections stage's staged tiles while that stage
+    writes ``sections/``; a resumed fit stage reads ``sections/``: the same axis, circles,
+    segments and references, bit for bit."""
+    store = fit_only(paper_job, tmp_path, scheduler)
+    # the writes finished, and then the scratch went
+    assert store.is_complete("sections")
+    assert not (Path(store.url) / "_staging" / "sections").exists()
+    fresh = {k: json.dumps(store.attrs[k], sort_keys=True) for k in ("axis", "segments",
+                                                                    "circles")}
+    refs = references(store)
+    cfg = dataclasses.replace(load_job(str(paper_job.job), env={}), store=store.url,
+                              methods=METHODS)
+    with Runner(scheduler) as runner:
+        fit_stage.run_fit(cfg, FurnaceStore.open(store.url, mode="r+"), runner)
+    again = store.reopen()
+    assert {k: json.dumps(again.attrs[k], sort_keys=True) for k in fresh} == fresh
+    assert references(again) == refs

@@ -52,7 +52,7 @@ BULK_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle),)
 POINT_DTYPE = np.float32
 
 
-def point_origin(matrix: np.ndarray) -> tuple[float, float, float]:
+def registration_origin(matrix: np.ndarray) -> tuple[float, float, float]:
     """The origin of a scan's stored points: the translation of its registration matrix
     (world = [x y z 1] . M), rounded to the millimetre."""
     t = np.round(np.asarray(matrix, dtype=np.float64).reshape(4, 4)[3, :3], 3)

@@ -1,8 +1,10 @@
 """The fit stage: section circles, the centre line (axis), segments and the reference surfaces.
 
-Tasks work on groups of consecutive planes read from ``sections/``; only small results (one
-circle per plane, a deterministic subsample of the section points in the map frame) come back
-to the driver, which fits the axis, segments the radius profile and fits each method's surface.
+Tasks work on groups of consecutive planes, read from ``sections/`` or, on a fresh run, gathered
+from the sections stage's staged tiles while that stage writes ``sections/`` (the same float32
+offsets either way, so the same fits); only small results (one circle per plane, a deterministic
+subsample of the section points in the map frame) come back to the driver, which fits the axis,
+segments the radius profile and fits each method's surface.
 
 Every method is fitted in memory to that one sample: at most ``SAMPLE_POINTS`` section points,
 every k-th by global index (all of them on small jobs), so the sections are read once for the

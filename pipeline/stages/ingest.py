@@ -30,7 +30,7 @@ from pipeline.runner import Runner
 from pipeline.stages.sections import TileJob, stage_tile
 from storage.errors import PTXFormatError
 from storage.ptx import ScanHeader, index_ptx, read_columns
-from storage.store import FurnaceStore, point_origin
+from storage.store import FurnaceStore, registration_origin
 from tasks.slicing import tile_block_range
 
 STAGE = "ingest"
@@ -104,7 +104,7 @@ def create_point_arrays(store: FurnaceStore, plans: list[ScanPlan]) -> None:
         h = p.header
         store.create_points(
             p.k, columns=h.columns, rows=h.rows, chunk_columns=h.chunk_columns,
-            has_rgb=h.n_values == 7, origin=point_origin(h.matrix_array()),
+            has_rgb=h.n_values == 7, origin=registration_origin(h.matrix_array()),
             attrs={
                 "source": h.path, "scan_index": h.index, "columns": h.columns, "rows": h.rows,
                 "scanner_position": list(h.scanner_position),
@@ -132,7 +132,7 @@ def ingest_chunk(job: ChunkJob, store_url: str, slicing: Slicing | None) -> Inge
     plan, chunk = job.plan, job.chunk
     h = plan.header
     c0, c1 = h.chunk_columns_range(chunk)
-    origin = point_origin(h.matrix_array())
+    origin = registration_origin(h.matrix_array())
     try:
         # the points as the store keeps them (float32 offsets from the scan's origin), and in
         # world metres as those make them again: a tile sliced here and one sliced from

@@ -8,7 +8,9 @@ Two rounds of tasks, a shuffle through the store:
    tile not staged so (a store ingested alone), by a task of this stage that reads the points;
 2. the driver lays out the CSR arrays (plane-major, then scan, then tile order, so the result
    never depends on scheduling) and one task per output chunk gathers its pieces from the
-   staged tiles and writes that chunk.
+   staged tiles and writes that chunk. In a whole job these writes run beside the later stages
+   (:class:`Writes`): the circle fits gather the same rows from the staged tiles, and the stage
+   is marked complete, and its scratch removed, once every chunk is written.
 
 No process ever holds the whole section set.
 """

@@ -54,14 +54,14 @@ def test_points_are_the_scans_in_world_coordinates(furnace_job):
 
 def test_points_are_stored_as_float32_offsets_within_2_um_of_the_text(furnace_job):
     from storage.ptx import index_ptx, read_scan
-    from storage.store import point_origin
+    from storage.store import registration_origin
 
     files, cfg, _ = furnace_job
     store = FurnaceStore.open(cfg.store)
     header = index_ptx(cfg.scans[0], 1)[0]
     parsed = read_scan(header).xyz
     origin = store.point_origin(0)
-    assert origin == point_origin(header.matrix_array())
+    assert origin == registration_origin(header.matrix_array())
     raw = store.scan_group(0)["xyz"]
     assert raw.dtype == np.float32
     back = store.read_xyz(0, 0, store.scan_shape(0)[0])

@@ -134,7 +134,10 @@ def write_block(store: FurnaceStore, method: str, level: int, row0: int, col0: i
                 block: np.ndarray) -> None:
     """Write a chunk-aligned block of a level (whole chunks, or up to the map's edge)."""
     arr = difference_array(store, method, level)
-    arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = block.astype(np.float32)
+    # no copy of a float32 block (a band's level 0 is 14-34 MB: its copy was a fifth of a band
+    # task)
+    arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = np.asarray(block,
+                                                                             dtype=np.float32)
 
 
 def read_block(store: FurnaceStore, method: str, level: int, rows: slice,

@@ -60,7 +60,7 @@ import numpy as np
 
 from tasks._jit import ngjit, ngjit_parallel
 
-__all__ = ["Sections", "slice_grid", "slice_grid_by_plane", "sort_by_plane", "tile_block_range"]
+__all__ = ["Sections", "slice_grid", "sort_by_plane", "tile_block_range"]
 
 #: Largest |z| / interval accepted: plane numbers and their heights stay exact in float64.
 _MAX_PLANE_INDEX = 2.0**50
@@ -221,44 +221,12 @@ def _emit(p, i, q, j, k_p, k_q, h, c, n, out_xyz, out_plane, out_col):  # noqa: 
 
 
 @ngjit
-def _tally(k_p, k_q, base, row):  # noqa: ANN001
-    """Count the planes edge (k_p, k_q) crosses into row[k - base]."""
-    for k in range(min(k_p, k_q) + 1, max(k_p, k_q) + 1):
-        row[k - base] += 1
-
-
-@ngjit
-def _emit_by_plane(p, i, q, j, k_p, k_q, h, base, cursor, out_xyz):  # noqa: ANN001
-    """_emit's points, each to the next free row of its plane (cursor[k - base])."""
-    xa = p[i, 0]
-    ya = p[i, 1]
-    za = p[i, 2]
-    dx = q[j, 0] - xa
-    dy = q[j, 1] - ya
-    dz = q[j, 2] - za
-    for k in range(min(k_p, k_q) + 1, max(k_p, k_q) + 1):
-        zk = k * h
-        t = (zk - za) / dz
-        n = cursor[k - base]
-        out_xyz[n, 0] = xa + t * dx
-        out_xyz[n, 1] = ya + t * dy
-        out_xyz[n, 2] = zk
-        cursor[k - base] = n + 1
-
-
-#: what _slice_column does with each crossing edge
-_COUNT, _FILL, _TALLY, _FILL_BY_PLANE = 0, 1, 2, 3
-
-
-@ngjit
-def _slice_column(block, b, c, total, h, f2, kc, kn, mode, start,  # noqa: ANN001
-                  out_xyz, out_plane, out_col, base, row):
-    """The crossings of column c (block column b): counted (``_COUNT``), written in canonical
-    order from row ``start`` (``_FILL``), counted per plane into ``row[k - base]`` (``_TALLY``)
-    or written to the next free row of their plane, ``row[k - base]`` (``_FILL_BY_PLANE``).
+def _slice_column(block, b, c, total, h, f2, kc, kn, fill, start,  # noqa: ANN001
+                  out_xyz, out_plane, out_col):
+    """Count (fill=False) or write (fill=True) the crossings of column c (block column b).
 
     kc and kn hold the plane floors of columns c and c + 1 (see ``_plane_floors``). Returns the
-    number of crossings (``_COUNT``, ``_FILL``).
+    number of crossings.
     """
     rows = block.shape[1]
     col = block[b]
@@ -285,15 +253,11 @@ def _slice_column(block, b, c, total, h, f2, kc, kn, mode, start,  # noqa: ANN00
                 if j + 2 < rows and kc[j + 2] != _MISSING:
                     n2 = _len2(col, j + 1, col, j + 2)
                 if not _is_jump(e2, n1, n2, f2):
-                    if mode == _FILL:
+                    if fill:
                         n = _emit(col, j, col, j + 1, k_a, k_b, h, c, n,
                                   out_xyz, out_plane, out_col)
-                    elif mode == _COUNT:
-                        n += abs(k_b - k_a)
-                    elif mode == _TALLY:
-                        _tally(k_a, k_b, base, row)
                     else:
-                        _emit_by_plane(col, j, col, j + 1, k_a, k_b, h, base, row, out_xyz)
+                        n += abs(k_b - k_a)
         # horizontal edge (c, j)-(c+1, j)
         if has_next:
             k_h = kn[j]
@@ -306,26 +270,21 @@ def _slice_column(block, b, c, total, h, f2, kc, kn, mode, start,  # noqa: ANN00
                 if has_right2 and _point_ok(right2, j):
                     n2 = _len2(nxt, j, right2, j)
                 if not _is_jump(e2, n1, n2, f2):
-                    if mode == _FILL:
+                    if fill:
                         n = _emit(col, j, nxt, j, k_a, k_h, h, c, n,
                                   out_xyz, out_plane, out_col)
-                    elif mode == _COUNT:
-                        n += abs(k_h - k_a)
-                    elif mode == _TALLY:
-                        _tally(k_a, k_h, base, row)
                     else:
-                        _emit_by_plane(col, j, nxt, j, k_a, k_h, h, base, row, out_xyz)
+                        n += abs(k_h - k_a)
     return n - start
 
 
 @ngjit
-def _slice_chunk(block, b0, c0, i0, i1, total, h, inv_h, f2, mode, counts, starts,  # noqa: ANN001
-                 out_xyz, out_plane, out_col, base, row):
+def _slice_chunk(block, b0, c0, i0, i1, total, h, inv_h, f2, fill, counts, starts,  # noqa: ANN001
+                 out_xyz, out_plane, out_col):
     """Owned columns c0 + i0 ... c0 + i1 - 1 in order, each column's plane floors found once.
 
-    ``_COUNT``: counts[i] = crossings of column c0 + i; ``_FILL``: write from starts[i] on;
-    ``_TALLY`` / ``_FILL_BY_PLANE``: per plane, into ``row`` (see ``_slice_column``). Any mode:
-    counts[i] = -1 when a point of the column or the next one is too far from z = 0.
+    Count pass (fill=False): counts[i] = crossings of column c0 + i, or -1 when a point of the
+    column or the next one is too far from z = 0. Fill pass: write from starts[i] on.
     """
     rows = block.shape[1]
     kc = np.empty(rows, np.int64)
@@ -338,10 +297,9 @@ def _slice_chunk(block, b0, c0, i0, i1, total, h, inv_h, f2, mode, counts, start
         if bad:
             counts[i] = -1
             return
-        n = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, mode,
-                          starts[i] if mode == _FILL else 0, out_xyz, out_plane, out_col, base,
-                          row)
-        if mode == _COUNT:
+        n = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, fill,
+                          starts[i] if fill else 0, out_xyz, out_plane, out_col)
+        if not fill:
             counts[i] = n
         kc, kn = kn, kc
 
@@ -352,52 +310,20 @@ def _count_sections(block, b0, c0, n_owned, total, h, inv_h, f2, counts):  # noq
     out_xyz = np.empty((0, 3))
     out_plane = np.empty(0, np.int64)
     out_col = np.empty(0, np.int32)
-    row = np.empty(0, np.int64)
     n_chunks = (n_owned + _CHUNK - 1) // _CHUNK
     for ch in nb.prange(n_chunks):
         _slice_chunk(block, b0, c0, ch * _CHUNK, min(ch * _CHUNK + _CHUNK, n_owned), total, h,
-                     inv_h, f2, _COUNT, counts, counts, out_xyz, out_plane, out_col, 0, row)
+                     inv_h, f2, False, counts, counts, out_xyz, out_plane, out_col)
 
 
 @ngjit_parallel
 def _fill_sections(block, b0, c0, n_owned, total, h, inv_h, f2, starts,  # noqa: ANN001
                    out_xyz, out_plane, out_col):
     """Write each owned column's crossings from its start row on, chunks in parallel."""
-    row = np.empty(0, np.int64)
     n_chunks = (n_owned + _CHUNK - 1) // _CHUNK
     for ch in nb.prange(n_chunks):
         _slice_chunk(block, b0, c0, ch * _CHUNK, min(ch * _CHUNK + _CHUNK, n_owned), total, h,
-                     inv_h, f2, _FILL, starts, starts, out_xyz, out_plane, out_col, 0, row)
-
-
-@ngjit_parallel
-def _tally_sections(block, b0, c0, n_owned, total, h, inv_h, f2, base, table,  # noqa: ANN001
-                    counts):
-    """Crossings of each chunk of owned columns per plane: table[chunk, k - base] (counts[i]
-    = -1 flags a column with z out of range), chunks in parallel."""
-    out_xyz = np.empty((0, 3))
-    out_plane = np.empty(0, np.int64)
-    out_col = np.empty(0, np.int32)
-    n_chunks = (n_owned + _CHUNK - 1) // _CHUNK
-    for ch in nb.prange(n_chunks):
-        _slice_chunk(block, b0, c0, ch * _CHUNK, min(ch * _CHUNK + _CHUNK, n_owned), total, h,
-                     inv_h, f2, _TALLY, counts, counts, out_xyz, out_plane, out_col, base,
-                     table[ch])
-
-
-@ngjit_parallel
-def _fill_by_plane(block, b0, c0, n_owned, total, h, inv_h, f2, base, cursor,  # noqa: ANN001
-                   out_xyz):
-    """Write each chunk's crossings to the next free rows of their planes (cursor[chunk, k -
-    base], the chunk's first row in each plane), chunks in parallel."""
-    out_plane = np.empty(0, np.int64)
-    out_col = np.empty(0, np.int32)
-    counts = np.zeros(n_owned, np.int64)
-    n_chunks = (n_owned + _CHUNK - 1) // _CHUNK
-    for ch in nb.prange(n_chunks):
-        _slice_chunk(block, b0, c0, ch * _CHUNK, min(ch * _CHUNK + _CHUNK, n_owned), total, h,
-                     inv_h, f2, _FILL_BY_PLANE, counts, counts, out_xyz, out_plane, out_col,
-                     base, cursor[ch])
+                     inv_h, f2, True, starts, starts, out_xyz, out_plane, out_col)
 
 
 @ngjit
@@ -462,32 +388,6 @@ def slice_grid(
         On a bad shape, parameter or owned range, a block that does not cover the owned
         columns' halo, or a point whose |z| / interval_m is 2**50 or more.
     """
-    job = _checked(block, interval_m, jump_factor, owned, block_start, total_columns)
-    if job is None:
-        return Sections.empty()
-    arr, h, f2, b0, c0, n_owned, total = job
-    inv_h = 1.0 / h
-    counts = np.zeros(n_owned, np.int64)
-    _count_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, counts)
-    _raise_if_out_of_range(counts, c0, h)
-    starts = np.zeros(n_owned + 1, np.int64)
-    np.cumsum(counts, out=starts[1:])
-    n = int(starts[-1])
-    out_xyz = np.empty((n, 3))
-    out_plane = np.empty(n, np.int64)
-    out_col = np.empty(n, np.int32)
-    if n:
-        _fill_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, starts, out_xyz, out_plane,
-                       out_col)
-    return Sections(out_xyz, out_plane, out_col)
-
-
-def _checked(block: np.ndarray, interval_m: float, jump_factor: float,
-             owned: tuple[int, int] | None, block_start: int,
-             total_columns: int | None,
-             ) -> tuple[np.ndarray, float, float, int, int, int, int] | None:
-    """slice_grid's arguments checked: (block as C float64, h, jump_factor^2, first owned block
-    column, first owned column, owned columns, grid columns), or None when nothing is owned."""
     arr = np.asarray(block)
     if not np.issubdtype(arr.dtype, np.floating):
         raise TypeError(f"block must hold floats (world metres), not {arr.dtype}")
@@ -518,11 +418,13 @@ def _checked(block: np.ndarray, interval_m: float, jump_factor: float,
         )
     n_owned = c1 - c0
     if n_owned == 0 or rows == 0:
-        return None
-    return arr, h, f * f, c0 - start, c0, n_owned, total
+        return Sections.empty()
 
-
-def _raise_if_out_of_range(counts: np.ndarray, c0: int, h: float) -> None:
+    inv_h = 1.0 / h
+    f2 = f * f
+    b0 = c0 - start
+    counts = np.zeros(n_owned, np.int64)
+    _count_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, counts)
     bad = np.flatnonzero(counts < 0)
     if bad.size:
         c = c0 + int(bad[0])
@@ -530,78 +432,16 @@ def _raise_if_out_of_range(counts: np.ndarray, c0: int, h: float) -> None:
             f"column {c} or {c + 1} has a height too far from 0 for planes every {h} m "
             f"(|z| / interval_m >= 2**50)"
         )
-
-
-#: planes x chunks of the per-plane count table slice_grid_by_plane allows per grid point of the
-#: block (past it, a few far-off points would make the table large: it sorts instead)
-_TABLE_PER_POINT = 4
-
-
-def slice_grid_by_plane(
-    block: np.ndarray,
-    *,
-    interval_m: float = 0.05,
-    jump_factor: float = 4.0,
-    owned: tuple[int, int] | None = None,
-    block_start: int = 0,
-    total_columns: int | None = None,
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """``sort_by_plane(slice_grid(...))``'s (xyz, counts, k_min), bit for bit, made directly.
-
-    The count pass counts each chunk of 16 columns' crossings per plane; the fill pass writes
-    every section point straight to its row of the plane-sorted output (a plane's rows in chunk
-    order, each chunk's in canonical order: the stable sort's order), so neither the
-    canonical-order arrays (plane, column) nor the sort's copy are made: on a 2000-column tile
-    of the 20 M point furnace (1.6 M points, 0.75 M section points) 82 -> 73 ms, one thread.
-
-    Parameters and errors are ``slice_grid``'s.
-
-    Returns
-    -------
-    xyz : np.ndarray
-        (n, 3) float64 section points, plane ascending.
-    counts : np.ndarray
-        (k_max - k_min + 1,) int64 points per plane (empty without points).
-    k_min : int
-        The lowest plane number (0 without points).
-    """
-    job = _checked(block, interval_m, jump_factor, owned, block_start, total_columns)
-    if job is None:
-        return np.empty((0, 3)), np.zeros(0, np.int64), 0
-    arr, h, f2, b0, c0, n_owned, total = job
-    # the planes an owned column's edges can cross lie within the floors of the heights of
-    # the owned columns and the one after (K(z) is floor(z / h) within one)
-    z = arr[b0:min(b0 + n_owned + 1, arr.shape[0]), :, 2]
-    finite = z[np.isfinite(z)]
-    if finite.size == 0:
-        return np.empty((0, 3)), np.zeros(0, np.int64), 0
-    lo, hi = float(finite.min()) / h, float(finite.max()) / h
-    n_chunks = (n_owned + _CHUNK - 1) // _CHUNK
-    if (max(abs(lo), abs(hi)) >= _MAX_PLANE_INDEX
-            or (hi - lo + 4) * n_chunks > _TABLE_PER_POINT * arr.shape[0] * arr.shape[1] + 4096):
-        s = slice_grid(block, interval_m=interval_m, jump_factor=jump_factor, owned=owned,
-                       block_start=block_start, total_columns=total_columns)
-        out, counts, k_min = sort_by_plane(s)
-        return out.xyz, counts, k_min
-    base = int(math.floor(lo)) - 1
-    n_planes = int(math.floor(hi)) + 2 - base
-    inv_h = 1.0 / h
-    table = np.zeros((n_chunks, n_planes), np.int64)
-    flags = np.zeros(n_owned, np.int64)
-    _tally_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, base, table, flags)
-    _raise_if_out_of_range(flags, c0, h)
-    per_plane = table.sum(axis=0)
-    n = int(per_plane.sum())
-    if n == 0:
-        return np.empty((0, 3)), np.zeros(0, np.int64), 0
-    # plane-major, then chunk order: chunk ch's first row in plane p
-    plane_start = np.concatenate([[0], np.cumsum(per_plane)[:-1]])
-    cursor = np.ascontiguousarray(plane_start[None, :] + (np.cumsum(table, axis=0) - table))
+    starts = np.zeros(n_owned + 1, np.int64)
+    np.cumsum(counts, out=starts[1:])
+    n = int(starts[-1])
     out_xyz = np.empty((n, 3))
-    _fill_by_plane(arr, b0, c0, n_owned, total, h, inv_h, f2, base, cursor, out_xyz)
-    live = np.flatnonzero(per_plane)
-    first, last = int(live[0]), int(live[-1])
-    return out_xyz, per_plane[first:last + 1].copy(), base + first
+    out_plane = np.empty(n, np.int64)
+    out_col = np.empty(n, np.int32)
+    if n:
+        _fill_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, starts, out_xyz, out_plane,
+                       out_col)
+    return Sections(out_xyz, out_plane, out_col)
 
 
 def sort_by_plane(s: Sections) -> tuple[Sections, np.ndarray, int]:

@@ -25,7 +25,7 @@ from pipeline.config import JobConfig
 from pipeline.plancheck import check_disjoint
 from pipeline.runner import Pending, Runner
 from storage.store import FurnaceStore
-from tasks.slicing import slice_grid_by_plane, tile_block_range
+from tasks.slicing import slice_grid, sort_by_plane, tile_block_range
 
 STAGE = "sections"
 
@@ -65,11 +65,12 @@ def stage_tile(store: FurnaceStore, job: TileJob, block: np.ndarray, block_start
     """Slice the tile's columns of ``block`` (grid columns from ``block_start``, covering
     ``tile_block_range``) and stage its section points sorted by plane, with their per-plane
     counts as the staged piece's meta (what a resumed or the next stage reads back)."""
-    xyz, counts, k_min = slice_grid_by_plane(block, interval_m=interval_m,
-                                             jump_factor=jump_factor, owned=(job.c0, job.c1),
-                                             block_start=block_start, total_columns=job.columns)
+    sec = slice_grid(block, interval_m=interval_m, jump_factor=jump_factor,
+                     owned=(job.c0, job.c1), block_start=block_start, total_columns=job.columns)
+    ordered, counts, k_min = sort_by_plane(sec)
+    counts = np.asarray(counts, dtype=np.int64)
     grid_points = int((job.c1 - job.c0) * block.shape[1])
-    store.write_staged(job.key, {"xyz": xyz}, counts,
+    store.write_staged(job.key, {"xyz": ordered.xyz}, counts,
                        attrs={"k_min": int(k_min), "grid_points": grid_points})
     return TileResult(job.key, int(k_min), counts, grid_points)
 

@@ -8,7 +8,7 @@ import numba
 import numpy as np
 import pytest
 
-from tasks.slicing import Sections, slice_grid, slice_grid_by_plane, sort_by_plane, tile_block_range
+from tasks.slicing import Sections, slice_grid, sort_by_plane, tile_block_range
 
 try:  # run as `python -m pytest` from the repository root, or with tests/ as packages
     from tests.tasks.naive import slice_grid_naive
@@ -440,47 +440,3 @@ def test_validation() -> None:
     # float32 is accepted (converted exactly)
     w = _wall_grid(np.random.default_rng(0)).astype(np.float32)
     _assert_same(slice_grid(w), slice_grid(w.astype(np.float64)))
-
-
-# --------------------------------------------------------------------------------------------
-# slicing straight into plane order
-
-
-def _assert_by_plane(xyz: np.ndarray, **kw) -> int:
-    want, counts, k_min = sort_by_plane(slice_grid(xyz, **kw))
-    got, got_counts, got_k_min = slice_grid_by_plane(xyz, **kw)
-    assert got.dtype == np.float64 and got_counts.dtype == np.int64
-    assert got.tobytes() == want.xyz.tobytes()
-    assert np.array_equal(got_counts, counts)
-    assert got_k_min == k_min
-    return len(want)
-
-
-@pytest.mark.parametrize("seed", range(5))
-@pytest.mark.parametrize("z0", [0.0, -2.3, 401.7])
-def test_by_plane_is_the_sorted_slicing(seed: int, z0: float) -> None:
-    rng = np.random.default_rng(seed)
-    xyz = _wall_grid(rng, cols=37, rows=23, z0=z0, jumps=0.1)
-    for h, f in [(H, 4.0), (0.13, 2.5), (0.01, np.inf)]:
-        assert _assert_by_plane(xyz, interval_m=h, jump_factor=f) > 20
-    # tiles of a larger grid, given their halo block, as the pipeline slices them
-    for c0, c1 in [(0, 16), (5, 22), (16, 37), (36, 37)]:
-        lo, hi = tile_block_range(c0, c1, 37)
-        _assert_by_plane(xyz[lo:hi], owned=(c0, c1), block_start=lo, total_columns=37)
-
-
-def test_by_plane_on_random_points_far_points_and_empty_input() -> None:
-    rng = np.random.default_rng(5)
-    xyz = rng.standard_normal((40, 9, 3)) * np.array([1.0, 1.0, 0.3])
-    xyz[rng.random((40, 9)) < 0.15] = np.nan
-    assert _assert_by_plane(xyz, interval_m=0.07) > 0
-    # a point hundreds of km up: too many planes for the per-plane table, sorted instead
-    far = xyz.copy()
-    far[3, 4] = [0.0, 0.0, 5e5]
-    assert _assert_by_plane(far, interval_m=0.07) > 0
-    out, counts, k_min = slice_grid_by_plane(np.full((4, 5, 3), np.nan))
-    assert out.shape == (0, 3) and counts.size == 0 and k_min == 0
-    bad = xyz.copy()
-    bad[0, 0, 2] = 1e16
-    with pytest.raises(ValueError, match="too far from 0"):
-        slice_grid_by_plane(bad, interval_m=0.07)

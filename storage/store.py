@@ -46,9 +46,9 @@ FORMAT_VERSION = 2
 BULK_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle),)
 #: the stored points: float32 offsets from a per-scan origin, the scan's registration translation
 #: to the millimetre (a scanner sees at most tens of metres, where a float32 offset is within 2 um
-#: of the parsed float64; PTX text holds 1 um). Float64 world metres were 3.3x the bytes after
-#: compression (lz4 does little for noisy float64 mantissas): writing a 1.7 M point chunk took
-#: 0.13 s, reading it 0.14 s; float32 offsets 0.034 s and 0.016 s.
+#: of the parsed float64; PTX text holds 1 um). lz4 does little for noisy float64 mantissas: a
+#: 1.7 M point chunk of float64 world metres was 20.1 MB, written in 83 ms and read in 153 ms
+#: (one codec thread); as float32 offsets it is 15.0 MB, 42 ms and 20 ms.
 POINT_DTYPE = np.float32
 
 

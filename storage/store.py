@@ -324,8 +324,9 @@ class FurnaceStore:
     def create_sections(self, n_points: int, offsets: np.ndarray, *, interval_m: float, k0: int,
                         chunk_points: int, origin: Sequence[float]) -> None:
         """Create ``sections/``; ``origin`` (world metres) is what its points are offsets from
-        (float32, as ``points/``: reading float64 world metres was most of the circle fits'
-        time, 0.8 of 1.6 CPU-s on 9.8 M section points)."""
+        (float32, as ``points/``: the circle tasks' 21 groups of the 20 M point furnace's 9.8 M
+        section points took 1.43 s in one process reading float64 world metres, 1.03 s reading
+        the float32 offsets as they are)."""
         chunk = max(1, min(chunk_points, max(n_points, 1)))
         g = self.root.create_group("sections", overwrite=True, attributes={
             "interval_m": float(interval_m), "k0": int(k0), "chunk_points": int(chunk),

@@ -79,9 +79,9 @@ def circles_task(group: PlaneGroup, store_url: str, params: dict[str, Any], seed
     index, world coordinates), the sample every surface fit sees, so the sections
     are read once for both."""
     store = FurnaceStore.open(store_url)
-    # the stored float32 offsets as they are (converting 0.5 M points to float64 world
-    # metres and copying out x, y cost a third of the fits); each plane is fitted relative
-    # to its own mean point
+    # the stored float32 offsets as they are (converting the groups' points to float64 world
+    # metres and copying out x, y took 0.23 of the 1.43 s of the 20 M point furnace's circle
+    # tasks, one process); each plane is fitted relative to its own mean point
     offsets, origin = store.read_section_offsets(group.start, group.stop)
     return _fit_group(group, store, offsets, origin, params, seed, stride)
 

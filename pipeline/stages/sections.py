@@ -17,6 +17,7 @@ No process ever holds the whole section set.
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
@@ -238,6 +239,7 @@ class Writes:
         self.outputs = outputs
         self.chunk = chunk
         self.pieces = pieces
+        self._dst = [p.dst for p in pieces]  # ascending: pieces are in output order
         self._pending: Pending | None = None
 
     def start(self) -> None:
@@ -256,8 +258,9 @@ class Writes:
             self._pending.cancel()
 
     def pieces_of(self, start: int, stop: int) -> list[Piece]:
-        """The pieces of CSR rows [start, stop), which must be whole planes."""
-        return [p for p in self.pieces if start <= p.dst < stop]
+        """The pieces of CSR rows [start, stop), which must be whole planes (a bisection: a
+        446 M point job has ~10^5 pieces and ~50 plane groups)."""
+        return self.pieces[bisect.bisect_left(self._dst, start):bisect.bisect_left(self._dst, stop)]
 
 
 def run_sections(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> SectionSummary:

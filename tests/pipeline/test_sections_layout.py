@@ -56,3 +56,22 @@ def test_split_pieces_cover_every_row_once_per_chunk():
             assert start <= p.dst and p.dst + p.n <= start + 4
             seen += list(range(p.dst, p.dst + p.n))
     assert seen == list(range(18))
+
+
+def test_the_pieces_of_a_plane_group_are_those_of_its_rows():
+    from pipeline.stages.sections import Writes
+
+    rng = np.random.default_rng(11)
+    jobs, results = [], []
+    for t in range(9):
+        counts = rng.integers(0, 6, size=12)
+        jobs.append(TileJob(k=t // 3, tile=t % 3, c0=0, c1=1, columns=1))
+        results.append(TileResult(f"s{t}", int(rng.integers(-2, 3)), counts.astype(np.int64), 10))
+    _k0, offsets, pieces = layout(results, jobs)
+    writes = Writes(None, None, [], 1, pieces)  # the circle fits' look-up, no store needed
+    for p0 in range(offsets.size - 1):
+        for p1 in range(p0 + 1, offsets.size):
+            start, stop = int(offsets[p0]), int(offsets[p1])
+            want = [p for p in pieces if start <= p.dst < stop]
+            assert writes.pieces_of(start, stop) == want
+            assert sum(p.n for p in want) == stop - start

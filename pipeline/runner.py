@@ -47,6 +47,26 @@ def worker_pre_spawn_env() -> dict[str, Any]:
     return env
 
 
+def _quiet_distributed() -> None:
+    """Dask's ``distributed`` logger at the root logger's level (INFO at the lowest).
+
+    distributed sets its own logger to INFO when it is imported, so the scheduler and nannies
+    of a local cluster (in this process) wrote some fifty INFO lines to stderr on every run,
+    even when the command then reported bad input in the one line it promises; ``furnace -v``
+    (root at INFO) still shows them."""
+    root = logging.getLogger().getEffectiveLevel()
+    logging.getLogger("distributed").setLevel(max(root, logging.INFO))
+
+
+def _worker_log_level() -> int:
+    """A local cluster's workers log at ERROR with ``-v`` (root at INFO or lower), else only
+    CRITICAL: a task that raises is logged by its worker with its traceback ("Compute
+    Failed"), on top of the one-line error the command reports for bad input; the exception
+    reaches the driver either way."""
+    return logging.ERROR if logging.getLogger().getEffectiveLevel() <= logging.INFO else (
+        logging.CRITICAL)
+
+
 def _numba_single_thread() -> None:
     os.environ["NUMBA_NUM_THREADS"] = "1"
 
@@ -98,6 +118,7 @@ class Runner:
             return self
         from distributed import Client, LocalCluster
 
+        _quiet_distributed()
         if self.scheduler_file:
             self.client = Client(scheduler_file=self.scheduler_file)
         elif self.scheduler and self.scheduler != "local":
@@ -107,7 +128,7 @@ class Runner:
             with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_pre_spawn_env()}):
                 self.cluster = LocalCluster(
                     n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                    env=dict(WORKER_ENV), silence_logs=logging.ERROR,
+                    env=dict(WORKER_ENV), silence_logs=_worker_log_level(),
                 )
             self.client = Client(self.cluster)
         self._stack.callback(self._close)

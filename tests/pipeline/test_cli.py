@@ -62,6 +62,21 @@ def test_bad_ptx_exits_2_with_one_line_and_leaves_no_store(tmp_path, text, line,
     assert not store.exists()
 
 
+def test_bad_ptx_on_the_local_cluster_logs_nothing_but_the_error(tmp_path):
+    """On the default scheduler (a local cluster in the command's process) neither
+    distributed's INFO lines nor the failing worker's traceback reach stderr."""
+    bad = tmp_path / "bad.ptx"
+    bad.write_text("garbage\n")
+    store = tmp_path / "out.zarr"
+    res = furnace("run", bad, "--out", store, "--workers", "1")
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+    assert lines[-1].startswith(f"error: {bad}:1:"), res.stderr
+    for noise in ("INFO", "Traceback", "Compute Failed", "distributed."):
+        assert noise not in res.stderr, res.stderr
+    assert not store.exists()
+
+
 def test_missing_file_and_bad_job_file_exit_2(tmp_path):
     res = furnace("run", tmp_path / "nope.ptx", "--out", tmp_path / "s.zarr", "--scheduler", "sync")
     assert res.returncode == 2

@@ -371,27 +371,28 @@ def test_cylindrical_finite_is_to_cylindrical_of_the_finite_points_bit_for_bit()
     xyz[rng.random((37, 23)) < 0.2] = np.nan
     xyz[0, 0, 0] = np.inf
     xyz[1, 1] = frame.point  # on the axis: theta of atan2(0, 0)
-    theta, z, r = cylindrical_finite(frame, xyz)
-    flat = xyz.reshape(-1, 3)
-    keep = np.isfinite(flat[:, 0])
-    t0, z0, r0 = frame.to_cylindrical(flat[keep])
-    assert theta.size == keep.sum() > 0
-    for got, want in ((theta, t0), (z, z0), (r, r0)):
-        assert got.tobytes() == want.tobytes()
+    theta, _z, _r = _assert_is_to_cylindrical_of_the_finite(frame, xyz,
+                                                             cylindrical_finite(frame, xyz))
     assert np.all((theta >= 0) & (theta < 2 * np.pi))
     # the store's points as they are kept: float32 offsets from an origin, the same bits as
     # their world points made in float64 first
     origin = np.array([500_120.0, 6_200_450.0, 10.0])
     offsets = (xyz - origin).astype(np.float32)
     offsets[2, 2, 0] = -0.0
-    world = offsets.astype(np.float64) + origin
-    theta, z, r = cylindrical_finite(frame, offsets, origin)
+    _assert_is_to_cylindrical_of_the_finite(frame, offsets.astype(np.float64) + origin,
+                                            cylindrical_finite(frame, offsets, origin))
+
+
+def _assert_is_to_cylindrical_of_the_finite(frame, world, got):
+    """``got`` (theta, z, r) is, bit for bit, ``frame.to_cylindrical`` of the world points
+    whose x is finite."""
     flat = world.reshape(-1, 3)
     keep = np.isfinite(flat[:, 0])
-    t0, z0, r0 = frame.to_cylindrical(flat[keep])
-    assert theta.size == keep.sum() > 0
-    for got, want in ((theta, t0), (z, z0), (r, r0)):
-        assert got.tobytes() == want.tobytes()
+    want = frame.to_cylindrical(flat[keep])
+    assert got[0].size == keep.sum() > 0
+    for g, w in zip(got, want, strict=True):
+        assert g.tobytes() == w.tobytes()
+    return got
 
 
 def naive_bins(theta, z, diff, grid, band_cols, threshold):

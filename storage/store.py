@@ -362,12 +362,16 @@ class FurnaceStore:
         """Points per Zarr chunk of the sections arrays (divides ``section_chunk_points``)."""
         return int(self.root["sections/xyz"].chunks[0])
 
-    def write_sections(self, start: int, xyz: np.ndarray, plane: np.ndarray,
+    def write_sections(self, start: int, offsets: np.ndarray, plane: np.ndarray,
                        scan: np.ndarray) -> None:
-        """Section points [start, start + len(xyz)) from world metres (float64)."""
+        """Section points [start, start + len(offsets)), as :func:`to_stored` gives them for
+        ``section_origin``."""
+        if offsets.dtype != POINT_DTYPE:
+            raise ValueError(f"section points are stored as {np.dtype(POINT_DTYPE)} offsets "
+                             f"(to_stored), not {offsets.dtype}")
         g = self.root["sections"]
-        stop = start + xyz.shape[0]
-        g["xyz"][start:stop] = to_stored(xyz, g.attrs["origin"])
+        stop = start + offsets.shape[0]
+        g["xyz"][start:stop] = offsets
         g["plane"][start:stop] = plane
         g["scan"][start:stop] = scan
 

@@ -60,7 +60,7 @@ import numpy as np
 
 from tasks._jit import ngjit, ngjit_parallel
 
-__all__ = ["Sections", "slice_grid", "sort_by_plane", "tile_block_range"]
+__all__ = ["Sections", "slice_grid", "sort_by_plane", "sort_offsets_by_plane", "tile_block_range"]
 
 #: Largest |z| / interval accepted: plane numbers and their heights stay exact in float64.
 _MAX_PLANE_INDEX = 2.0**50
@@ -341,6 +341,20 @@ def _scatter_by_plane(xyz, plane, column, k_min, starts, out_xyz, out_plane, out
         out_col[r] = column[i]
 
 
+@ngjit
+def _scatter_offsets_by_plane(xyz, plane, k_min, starts, o, out):  # noqa: ANN001
+    """Stable counting sort by plane of the points alone, each as float32 xyz - o."""
+    nxt = starts.copy()
+    o0, o1, o2 = o[0], o[1], o[2]
+    for i in range(plane.shape[0]):
+        p = plane[i] - k_min
+        r = nxt[p]
+        nxt[p] = r + 1
+        out[r, 0] = np.float32(xyz[i, 0] - o0)
+        out[r, 1] = np.float32(xyz[i, 1] - o1)
+        out[r, 2] = np.float32(xyz[i, 2] - o2)
+
+
 # --------------------------------------------------------------------------------------------
 # wrappers
 
@@ -444,6 +458,15 @@ def slice_grid(
     return Sections(out_xyz, out_plane, out_col)
 
 
+def _plane_counts(plane: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(points per plane k_min ... k_max, each plane's first row in plane order, k_min)."""
+    k_min = int(plane.min())
+    counts = np.bincount(plane - k_min).astype(np.int64, copy=False)
+    starts = np.zeros(counts.size, np.int64)
+    np.cumsum(counts[:-1], out=starts[1:])
+    return counts, starts, k_min
+
+
 def sort_by_plane(s: Sections) -> tuple[Sections, np.ndarray, int]:
     """Section points stably sorted by plane, for a CSR-by-plane store.
 
@@ -466,10 +489,7 @@ def sort_by_plane(s: Sections) -> tuple[Sections, np.ndarray, int]:
     if n == 0:
         return s, np.zeros(0, np.int64), 0
     plane = np.ascontiguousarray(s.plane, dtype=np.int64)
-    k_min = int(plane.min())
-    counts = np.bincount(plane - k_min).astype(np.int64, copy=False)
-    starts = np.zeros(counts.size, np.int64)
-    np.cumsum(counts[:-1], out=starts[1:])
+    counts, starts, k_min = _plane_counts(plane)
     out_xyz = np.empty((n, 3))
     out_plane = np.empty(n, np.int64)
     out_col = np.empty(n, np.int32)
@@ -477,3 +497,38 @@ def sort_by_plane(s: Sections) -> tuple[Sections, np.ndarray, int]:
                       np.ascontiguousarray(s.column, dtype=np.int32), k_min, starts,
                       out_xyz, out_plane, out_col)
     return Sections(out_xyz, out_plane, out_col), counts, k_min
+
+
+def sort_offsets_by_plane(s: Sections, origin: Sequence[float]) -> tuple[np.ndarray, np.ndarray, int]:
+    """The points of :func:`sort_by_plane`'s order alone, as float32 offsets from ``origin``.
+
+    What the sections store keeps (``xyz - origin`` in float64, rounded to float32 once), in
+    one pass and without the plane and column arrays: a sections tile staged this way is half
+    the bytes of float64 world metres, and its readers use the offsets as they are.
+
+    Parameters
+    ----------
+    s : Sections
+        Any order.
+    origin : sequence of 3 floats
+        World metres.
+
+    Returns
+    -------
+    offsets : np.ndarray
+        (n, 3) float32, plane ascending, ties in their input order.
+    counts, k_min
+        As :func:`sort_by_plane`'s.
+    """
+    o = np.asarray(origin, dtype=np.float64)
+    if o.shape != (3,):
+        raise ValueError(f"origin must be 3 world coordinates, not shape {o.shape}")
+    n = len(s)
+    if n == 0:
+        return np.empty((0, 3), np.float32), np.zeros(0, np.int64), 0
+    plane = np.ascontiguousarray(s.plane, dtype=np.int64)
+    counts, starts, k_min = _plane_counts(plane)
+    out = np.empty((n, 3), np.float32)
+    _scatter_offsets_by_plane(np.ascontiguousarray(s.xyz, dtype=np.float64), plane, k_min, starts,
+                              o, out)
+    return out, counts, k_min

@@ -29,7 +29,7 @@ from pipeline.config import JobConfig
 from pipeline.runner import Runner
 from pipeline.stages.sections import Piece, Writes, gather_rows
 from storage.errors import FurnaceError
-from storage.store import FurnaceStore, from_stored, to_stored
+from storage.store import FurnaceStore, from_stored
 from tasks.axis import fit_axis
 from tasks.circles import fit_circles
 from tasks.frame import AxisFrame
@@ -94,8 +94,8 @@ def circles_task_staged(item: tuple[PlaneGroup, list[Piece]], store_url: str,
     group, pieces = item
     store = FurnaceStore.open(store_url)
     origin = store.section_origin()
-    xyz = gather_rows(store, pieces, group.start, group.stop - group.start)
-    return _fit_group(group, store, to_stored(xyz, origin), origin, params, seed, stride)
+    offsets = gather_rows(store, pieces, group.start, group.stop - group.start, origin)
+    return _fit_group(group, store, offsets, origin, params, seed, stride)
 
 
 def _fit_group(group: PlaneGroup, store: FurnaceStore, offsets: np.ndarray,

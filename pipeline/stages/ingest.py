@@ -27,7 +27,7 @@ import numpy as np
 from pipeline.config import JobConfig
 from pipeline.plancheck import check_disjoint
 from pipeline.runner import Runner
-from pipeline.stages.sections import TileJob, stage_tile
+from pipeline.stages.sections import TileJob, sections_origin, stage_tile
 from storage.errors import PTXFormatError
 from storage.ptx import ScanHeader, index_ptx, read_columns
 from storage.store import FurnaceStore, registration_origin
@@ -149,7 +149,7 @@ def ingest_chunk(job: ChunkJob, store_url: str, slicing: Slicing | None) -> Inge
                        None if data.rgb is None else data.rgb[own])
     if slicing is not None:
         stage_tile(store, TileJob(plan.k, chunk, c0, c1, h.columns), data.xyz, job.lo,
-                   slicing.interval_m, slicing.jump_factor)
+                   slicing.interval_m, slicing.jump_factor, sections_origin(store))
     missing = int(np.isnan(stored[own][..., 0]).sum())
     n_own = (c1 - c0) * h.rows
     result = IngestResult(plan.k, chunk, n_own - missing, missing)

@@ -3,9 +3,10 @@
 Two rounds of tasks, a shuffle through the store:
 
 1. every tile of columns (a Zarr chunk of ``points/<k>`` with a small halo) is sliced, its
-   section points sorted by plane and staged in ``_staging/sections`` with their per-plane
-   counts: by the ingest task that parsed the chunk (it has the points in memory), or, for a
-   tile not staged so (a store ingested alone), by a task of this stage that reads the points;
+   section points sorted by plane and staged in ``_staging/sections``, as the float32 offsets
+   from the sections' origin that ``sections/`` keeps, with their per-plane counts: by the
+   ingest task that parsed the chunk (it has the points in memory), or, for a tile not staged
+   so (a store ingested alone), by a task of this stage that reads the points;
 2. the driver lays out the CSR arrays (plane-major, then scan, then tile order, so the result
    never depends on scheduling) and one task per output chunk gathers its pieces from the
    staged tiles and writes that chunk. In a whole job these writes run beside the later stages
@@ -25,8 +26,9 @@ import numpy as np
 from pipeline.config import JobConfig
 from pipeline.plancheck import check_disjoint
 from pipeline.runner import Pending, Runner
-from storage.store import FurnaceStore
-from tasks.slicing import slice_grid, sort_by_plane, tile_block_range
+from storage.errors import StoreError
+from storage.store import POINT_DTYPE, FurnaceStore, from_stored, to_stored
+from tasks.slicing import slice_grid, sort_offsets_by_plane, tile_block_range
 
 STAGE = "sections"
 
@@ -62,17 +64,19 @@ def plan_tiles(store: FurnaceStore) -> list[TileJob]:
 
 
 def stage_tile(store: FurnaceStore, job: TileJob, block: np.ndarray, block_start: int,
-               interval_m: float, jump_factor: float) -> TileResult:
+               interval_m: float, jump_factor: float,
+               origin: tuple[float, float, float]) -> TileResult:
     """Slice the tile's columns of ``block`` (grid columns from ``block_start``, covering
-    ``tile_block_range``) and stage its section points sorted by plane, with their per-plane
-    counts as the staged piece's meta (what a resumed or the next stage reads back)."""
+    ``tile_block_range``) and stage its section points sorted by plane, as float32 offsets from
+    ``origin`` (:func:`sections_origin`), with their per-plane counts and the origin as the
+    staged piece's meta (what a resumed or the next stage reads back)."""
     sec = slice_grid(block, interval_m=interval_m, jump_factor=jump_factor,
                      owned=(job.c0, job.c1), block_start=block_start, total_columns=job.columns)
-    ordered, counts, k_min = sort_by_plane(sec)
-    counts = np.asarray(counts, dtype=np.int64)
+    offsets, counts, k_min = sort_offsets_by_plane(sec, origin)
     grid_points = int((job.c1 - job.c0) * block.shape[1])
-    store.write_staged(job.key, {"xyz": ordered.xyz}, counts,
-                       attrs={"k_min": int(k_min), "grid_points": grid_points})
+    store.write_staged(job.key, {"xyz": offsets}, counts,
+                       attrs={"k_min": int(k_min), "grid_points": grid_points,
+                              "origin": [float(v) for v in origin]})
     return TileResult(job.key, int(k_min), counts, grid_points)
 
 
@@ -83,7 +87,7 @@ def slice_tile(job: TileJob, store_url: str, interval_m: float,
     store = FurnaceStore.open(store_url, mode="r+")
     lo, hi = tile_block_range(job.c0, job.c1, job.columns)
     block = store.read_xyz(job.k, lo, hi)
-    result = stage_tile(store, job, block, lo, interval_m, jump_factor)
+    result = stage_tile(store, job, block, lo, interval_m, jump_factor, sections_origin(store))
     store.mark_task_done(STAGE, _slice_key(job), _tile_info(result))
     return result
 
@@ -170,10 +174,11 @@ def split_pieces(pieces: list[Piece], chunk_points: int, n_points: int) -> list[
     return out
 
 
-def gather_rows(store: FurnaceStore, pieces: list[Piece], start: int, n: int) -> np.ndarray:
-    """Rows [start, start + n) of the CSR points (float64 world metres) from the staged tiles;
-    ``pieces`` are the pieces of exactly those rows."""
-    xyz = np.empty((n, 3), dtype=np.float64)
+def gather_rows(store: FurnaceStore, pieces: list[Piece], start: int, n: int,
+                origin: tuple[float, ...]) -> np.ndarray:
+    """Rows [start, start + n) of the CSR points from the staged tiles, as float32 offsets
+    from ``origin`` (the sections' origin); ``pieces`` are the pieces of exactly those rows."""
+    xyz = np.empty((n, 3), dtype=POINT_DTYPE)
     # one read per staged tile: its pieces in these rows are consecutive planes, so they lie
     # in one short range of its plane-sorted arrays
     by_key: dict[str, list[Piece]] = {}
@@ -182,11 +187,25 @@ def gather_rows(store: FurnaceStore, pieces: list[Piece], start: int, n: int) ->
     for key, ps in by_key.items():
         lo = min(p.src for p in ps)
         hi = max(p.src + p.n for p in ps)
-        rows = store.read_staged(key, ["xyz"], lo, hi)["xyz"]
+        meta = store.staged_meta(key)
+        if meta is None:
+            raise StoreError(f"{store.url}: no staged piece {key!r}")
+        rows = _staged_offsets(store.read_staged(key, ["xyz"], lo, hi, meta=meta)["xyz"],
+                               meta["attrs"].get("origin"), origin)
         for p in ps:
             a = p.dst - start
             xyz[a:a + p.n] = rows[p.src - lo:p.src - lo + p.n]
     return xyz
+
+
+def _staged_offsets(rows: np.ndarray, staged_origin: list[float] | None,
+                    origin: tuple[float, ...]) -> np.ndarray:
+    """Staged section points as offsets from ``origin``: as they are when staged so, else (a
+    piece staged by an older run: float64 world metres, or from another origin) converted."""
+    if staged_origin is not None and tuple(staged_origin) == tuple(origin):
+        return rows
+    world = rows if staged_origin is None else from_stored(rows, staged_origin)
+    return to_stored(world, origin)
 
 
 def write_output_chunk(item: tuple[int, list[Piece]], store_url: str, chunk_points: int) -> int:
@@ -195,7 +214,7 @@ def write_output_chunk(item: tuple[int, list[Piece]], store_url: str, chunk_poin
     store = FurnaceStore.open(store_url, mode="r+")
     n_total = store.section_layout().n_points
     n = min(chunk_points, n_total - start)
-    xyz = gather_rows(store, pieces, start, n)
+    xyz = gather_rows(store, pieces, start, n, store.section_origin())
     plane = np.empty(n, dtype=np.int32)
     scan = np.empty(n, dtype=np.int16)
     for p in pieces:
@@ -208,11 +227,11 @@ def write_output_chunk(item: tuple[int, list[Piece]], store_url: str, chunk_poin
 
 
 def sections_origin(store: FurnaceStore) -> tuple[float, float, float]:
-    """The origin of the stored section points: the mean of the scans' origins (inside the
-    furnace), to the millimetre."""
-    origins = [store.point_origin(k) for k in range(store.scan_count())]
-    o = np.round(np.mean(origins, axis=0), 3) if origins else np.zeros(3)
-    return (float(o[0]), float(o[1]), float(o[2]))
+    """The origin of the section points, staged and stored: the first scan's origin (its
+    scanner stands inside the furnace, where a float32 offset is within 2 um of every wall
+    point), which every ingest task knows, as it stages its tile's points, before the later
+    files are indexed."""
+    return store.point_origin(0)
 
 
 @dataclass(frozen=True, slots=True)

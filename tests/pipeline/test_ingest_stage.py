@@ -69,3 +69,38 @@ def test_a_lost_staged_tile_is_sliced_again(job, tmp_path):
     assert summary.skipped == ["ingest"]
     for a, b in zip(sections(ref.store), sections(cfg.store), strict=True):
         assert a.tobytes() == b.tobytes()
+
+
+def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
+    """A piece staged as float64 world metres (the previous staging, left by an interrupted
+    run) gives the same sections bit for bit; one staged from another origin is converted."""
+    from pipeline.job import open_or_create
+    from pipeline.stages import ingest as ingest_stage
+    from pipeline.stages.sections import _staged_offsets, sections_origin
+    from storage.store import from_stored, to_stored
+
+    ref = dataclasses.replace(job, store=str(tmp_path / "ref.zarr"))
+    cfg = dataclasses.replace(job, store=str(tmp_path / "old.zarr"))
+    with Runner("sync") as runner:
+        run_job(ref, runner, until="sections")
+        store, _ = open_or_create(cfg, force=False)
+        slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
+        _plans, results = ingest_stage.run_ingest(cfg, store, runner, slicing=slicing)
+        store.mark_complete("ingest", {"points": sum(r.points for r in results)})
+        origin = sections_origin(store)
+        meta = store.staged_meta("sections/s0-t1")
+        off = store.read_staged("sections/s0-t1", ["xyz"], 0, int(np.sum(meta["counts"])))["xyz"]
+        assert off.dtype == np.float32 and meta["attrs"]["origin"] == list(origin)
+        attrs = {k: v for k, v in meta["attrs"].items() if k != "origin"}
+        store.write_staged("sections/s0-t1", {"xyz": from_stored(off, origin)}, meta["counts"],
+                           attrs=attrs)
+        summary = run_job(cfg, runner, until="sections")
+    assert summary.skipped == ["ingest"]
+    for a, b in zip(sections(ref.store), sections(cfg.store), strict=True):
+        assert a.tobytes() == b.tobytes()
+    other = (origin[0] + 3.0, origin[1] - 2.0, origin[2] + 0.5)
+    moved = to_stored(from_stored(off, origin), other)
+    back = _staged_offsets(moved, list(other), origin)
+    assert back.dtype == np.float32
+    assert np.abs(back.astype(np.float64) - off).max() <= 2e-6
+    assert _staged_offsets(off, list(origin), origin) is off

@@ -98,7 +98,10 @@ def test_sections_written_by_units_of_small_chunks_read_any_range(store):
     scan = rng.integers(0, 12, n).astype(np.int16)
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
-        store.write_sections(start, xyz[start:stop], plane[start:stop], scan[start:stop])
+        store.write_sections(start, to_stored(xyz[start:stop], origin), plane[start:stop],
+                             scan[start:stop])
+    with pytest.raises(ValueError, match="float32 offsets"):
+        store.write_sections(0, xyz[:10], plane[:10], scan[:10])
     lay = store.section_layout()
     assert lay.n_points == n and lay.k0 == 3
     for a, b in [(0, n), (559_999, 560_001), (70_000, 250_000), (n - 1, n)]:

@@ -8,7 +8,7 @@ import numba
 import numpy as np
 import pytest
 
-from tasks.slicing import Sections, slice_grid, sort_by_plane, tile_block_range
+from tasks.slicing import Sections, slice_grid, sort_by_plane, sort_offsets_by_plane, tile_block_range
 
 try:  # run as `python -m pytest` from the repository root, or with tests/ as packages
     from tests.tasks.naive import slice_grid_naive
@@ -411,6 +411,24 @@ def test_sort_by_plane() -> None:
     assert len(empty) == 0
     assert c.size == 0
     assert k == 0
+
+
+def test_sort_offsets_by_plane() -> None:
+    """The offsets are sort_by_plane's points minus the origin in float64, rounded once."""
+    rng = np.random.default_rng(4)
+    s = slice_grid(_wall_grid(rng, cols=23, rows=19) + np.array([512.3, -77.25, 3.0]))
+    srt, counts, k_min = sort_by_plane(s)
+    origin = (512.0, -77.0, 0.5)
+    off, c2, k2 = sort_offsets_by_plane(s, origin)
+    assert off.dtype == np.float32 and off.shape == (len(s), 3)
+    assert np.array_equal(off, (srt.xyz - np.array(origin)).astype(np.float32))
+    assert np.array_equal(c2, counts) and k2 == k_min
+    # the stored offset is within float32's rounding of the world point
+    assert np.abs(off.astype(np.float64) + origin - srt.xyz).max() < 1e-6
+    e, c, k = sort_offsets_by_plane(Sections.empty(), origin)
+    assert e.shape == (0, 3) and e.dtype == np.float32 and c.size == 0 and k == 0
+    with pytest.raises(ValueError, match="origin"):
+        sort_offsets_by_plane(s, (0.0, 0.0))
 
 
 def test_validation() -> None:

@@ -41,12 +41,13 @@ c + 1 < columns. Output order is canonical: column, then row, then the vertical 
 horizontal one, then plane ascending; so the tiles' outputs concatenated in tile order equal the
 whole-grid output bit for bit, for any tile width.
 
-Kernels: two passes over the owned columns (count the crossings of each column, prefix sum, fill
-an exactly sized output), ``prange`` over chunks of 16 columns. Within a chunk each column's plane
-floors K(z) are computed once (a vectorised loop) and reused by its left neighbour's horizontal
-edges; edge lengths and the jump test are evaluated only for edges that cross a plane. Each
-column writes only its own output range, so the output does not depend on the number of threads
-or on the chunking.
+Kernels: on several numba threads, two passes over the owned columns (count the crossings of
+each column, prefix sum, fill an exactly sized output), ``prange`` over chunks of 16 columns; on
+one thread (a Dask worker), one pass that counts and then writes each column in turn, into
+outputs that grow as needed. Each column's plane floors K(z) are computed once (a vectorised
+loop) and reused by its left neighbour's horizontal edges; edge lengths and the jump test are
+evaluated only for edges that cross a plane. Each column writes only its own output range, so
+the output does not depend on the number of threads or on the chunking.
 """
 
 from __future__ import annotations
@@ -327,6 +328,45 @@ def _fill_sections(block, b0, c0, n_owned, total, h, inv_h, f2, starts,  # noqa:
 
 
 @ngjit
+def _slice_sequential(block, b0, c0, n_owned, total, h, inv_h, f2, cap):  # noqa: ANN001
+    """Both passes column by column on one thread: each column is counted and then written
+    while its points are in cache, its plane floors found once, into outputs that grow by
+    doubling from ``cap`` rows. Returns (xyz, plane, column, n, bad) with ``bad`` the first
+    owned column (0-based) whose floors are out of range, or -1."""
+    rows = block.shape[1]
+    out_xyz = np.empty((cap, 3))
+    out_plane = np.empty(cap, np.int64)
+    out_col = np.empty(cap, np.int32)
+    kc = np.empty(rows, np.int64)
+    kn = np.empty(rows, np.int64)
+    bad = _plane_floors(block[b0], h, inv_h, kc)
+    n = 0
+    for i in range(n_owned):
+        c = c0 + i
+        if c + 1 < total:
+            bad |= _plane_floors(block[b0 + i + 1], h, inv_h, kn)
+        if bad:
+            return out_xyz, out_plane, out_col, n, i
+        m = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, False, 0,
+                          out_xyz, out_plane, out_col)
+        if n + m > out_plane.shape[0]:
+            grown = max(2 * out_plane.shape[0], n + m)
+            xyz2 = np.empty((grown, 3))
+            plane2 = np.empty(grown, np.int64)
+            col2 = np.empty(grown, np.int32)
+            xyz2[:n] = out_xyz[:n]
+            plane2[:n] = out_plane[:n]
+            col2[:n] = out_col[:n]
+            out_xyz, out_plane, out_col = xyz2, plane2, col2
+        if m:
+            _slice_column(block, b0 + i, c, total, h, f2, kc, kn, True, n,
+                          out_xyz, out_plane, out_col)
+        n += m
+        kc, kn = kn, kc
+    return out_xyz, out_plane, out_col, n, -1
+
+
+@ngjit
 def _scatter_by_plane(xyz, plane, column, k_min, starts, out_xyz, out_plane, out_col):  # noqa: ANN001, E501
     """Stable counting sort by plane: row i goes to the next free row of its plane."""
     nxt = starts.copy()
@@ -437,15 +477,20 @@ def slice_grid(
     inv_h = 1.0 / h
     f2 = f * f
     b0 = c0 - start
+    if nb.get_num_threads() == 1:
+        # one thread (a Dask worker's): one pass, each column counted and written while in
+        # cache (a 1.66 M point tile 60 -> 34 ms); the outputs start at half the grid points
+        # (the simulated furnaces give 30-50 %) and grow when a tile gives more
+        out_xyz, out_plane, out_col, n, bad_i = _slice_sequential(
+            arr, b0, c0, n_owned, total, h, inv_h, f2, n_owned * rows // 2 + 1024)
+        if bad_i >= 0:
+            _raise_far(c0 + int(bad_i), h)
+        return Sections(out_xyz[:n], out_plane[:n], out_col[:n])
     counts = np.zeros(n_owned, np.int64)
     _count_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, counts)
     bad = np.flatnonzero(counts < 0)
     if bad.size:
-        c = c0 + int(bad[0])
-        raise ValueError(
-            f"column {c} or {c + 1} has a height too far from 0 for planes every {h} m "
-            f"(|z| / interval_m >= 2**50)"
-        )
+        _raise_far(c0 + int(bad[0]), h)
     starts = np.zeros(n_owned + 1, np.int64)
     np.cumsum(counts, out=starts[1:])
     n = int(starts[-1])
@@ -465,6 +510,13 @@ def _plane_counts(plane: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     starts = np.zeros(counts.size, np.int64)
     np.cumsum(counts[:-1], out=starts[1:])
     return counts, starts, k_min
+
+
+def _raise_far(c: int, h: float) -> None:
+    raise ValueError(
+        f"column {c} or {c + 1} has a height too far from 0 for planes every {h} m "
+        f"(|z| / interval_m >= 2**50)"
+    )
 
 
 def sort_by_plane(s: Sections) -> tuple[Sections, np.ndarray, int]:

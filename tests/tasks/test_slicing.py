@@ -99,9 +99,22 @@ def _tiled(xyz: np.ndarray, width: int, **kw: float) -> Sections:
 # against the naive reference
 
 
+@pytest.fixture(params=[1, 2], ids=["one-thread", "two-threads"])
+def numba_threads(request):
+    """Run the test on one numba thread (the one-pass kernel, as on a Dask worker) and on two
+    (the two-pass parallel kernels)."""
+    n = min(request.param, numba.config.NUMBA_NUM_THREADS)
+    before = numba.get_num_threads()
+    numba.set_num_threads(n)
+    try:
+        yield n
+    finally:
+        numba.set_num_threads(before)
+
+
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("z0", [0.0, -2.3, 401.7])
-def test_matches_naive_on_rough_walls(seed: int, z0: float) -> None:
+def test_matches_naive_on_rough_walls(seed: int, z0: float, numba_threads: int) -> None:
     rng = np.random.default_rng(seed)
     xyz = _wall_grid(rng, z0=z0)
     for h, f in [(H, 4.0), (0.13, 2.5), (0.01, 4.0)]:
@@ -114,7 +127,7 @@ def test_matches_naive_on_rough_walls(seed: int, z0: float) -> None:
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_matches_naive_on_random_points(seed: int) -> None:
+def test_matches_naive_on_random_points(seed: int, numba_threads: int) -> None:
     rng = np.random.default_rng(100 + seed)
     xyz = rng.standard_normal((11, 7, 3)) * np.array([1.0, 1.0, 0.3])
     xyz[rng.random((11, 7)) < 0.15] = np.nan
@@ -141,7 +154,7 @@ def test_jump_rule_removes_some_edges_on_rough_walls() -> None:
 
 @pytest.mark.parametrize("width", [1, 2, 3, 5, 7, 13, 40])
 @pytest.mark.parametrize("z0", [0.0, 250.3])
-def test_tiles_concatenate_to_whole_grid(width: int, z0: float) -> None:
+def test_tiles_concatenate_to_whole_grid(width: int, z0: float, numba_threads: int) -> None:
     rng = np.random.default_rng(width)
     for cols, rows in [(13, 17), (31, 6)]:
         xyz = _wall_grid(rng, cols=cols, rows=rows, z0=z0, snap=0.3)
@@ -366,9 +379,13 @@ def test_negative_and_large_heights() -> None:
     assert np.array_equal(s.xyz, ref[0])
 
 
-def test_height_too_far_from_zero_raises() -> None:
+def test_height_too_far_from_zero_raises(numba_threads: int) -> None:
     with pytest.raises(ValueError, match="column 0"):
         slice_grid(_column([1e15, 1e15 + 1.0]))
+    g = _wall_grid(np.random.default_rng(1), cols=9, rows=5)
+    g[6, 2, 2] = 1e15  # column 6's point: found in column 5's pass (its right neighbour)
+    with pytest.raises(ValueError, match="column 5 or 6"):
+        slice_grid(g)
 
 
 @pytest.mark.parametrize("transpose", [False, True])
@@ -458,3 +475,17 @@ def test_validation() -> None:
     # float32 is accepted (converted exactly)
     w = _wall_grid(np.random.default_rng(0)).astype(np.float32)
     _assert_same(slice_grid(w), slice_grid(w.astype(np.float64)))
+
+
+def test_one_pass_outputs_grow_past_their_first_size() -> None:
+    """The one-pass kernel started with room for one row gives the two-pass result."""
+    from tasks.slicing import _slice_sequential
+
+    xyz = _wall_grid(np.random.default_rng(9), cols=30, rows=21)
+    ref = slice_grid_naive(xyz, H, 4.0)
+    out_xyz, plane, column, n, bad = _slice_sequential(xyz, 0, 0, 30, 30, H, 1.0 / H, 16.0, 1)
+    assert bad == -1 and n == ref[1].size > 100
+    assert out_xyz.shape[0] >= n
+    assert np.array_equal(out_xyz[:n], ref[0])
+    assert np.array_equal(plane[:n], ref[1])
+    assert np.array_equal(column[:n], ref[2])

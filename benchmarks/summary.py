@@ -57,6 +57,9 @@ def summarise(note: str | None = None) -> dict[str, Any]:
                 ratio = four["run_s_median"] / nominal["by_workers"]["2"]["run_s_median"]
                 out[f"all_four_over_nominal{suffix}"] = round(ratio, 3)
                 out[f"per_added_method{suffix}"] = round((ratio - 1.0) / 3.0, 3)
+    paper_size = _load("run-nominal-446M")  # the paper's 446 M points (bench_run.py --points 446)
+    if paper_size and "2" in paper_size.get("by_workers", {}):
+        out["run_2_workers_446M"] = paper_size["by_workers"]["2"]
     each = _load("run-each-20M")
     if each:
         out["run_each_method_alone"] = _run(each)

@@ -31,6 +31,25 @@ def sections(url: str) -> tuple[np.ndarray, ...]:
     return (*store.read_sections(0, lay.n_points), lay.offsets)
 
 
+def ingested_with_staged_tiles(cfg, runner) -> FurnaceStore:
+    """A store whose ingest stage finished, slicing as it parsed (the staged tiles kept), as a
+    run stopped right after ingest leaves it."""
+    from pipeline.job import open_or_create
+    from pipeline.stages import ingest as ingest_stage
+
+    store, _ = open_or_create(cfg, force=False)
+    slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
+    _plans, results = ingest_stage.run_ingest(cfg, store, runner, slicing=slicing)
+    store.mark_complete("ingest", {"points": sum(r.points for r in results)})
+    store.clear_ledger("ingest")
+    return store
+
+
+def assert_same_sections(a_url: str, b_url: str) -> None:
+    for a, b in zip(sections(a_url), sections(b_url), strict=True):
+        assert a.tobytes() == b.tobytes()
+
+
 def test_sliced_while_ingesting_equals_sliced_from_the_store(job, tmp_path):
     fused = dataclasses.replace(job, store=str(tmp_path / "fused.zarr"))
     apart = dataclasses.replace(job, store=str(tmp_path / "apart.zarr"))
@@ -43,39 +62,28 @@ def test_sliced_while_ingesting_equals_sliced_from_the_store(job, tmp_path):
         assert store.staged_meta("sections/s0-t0") is None  # nothing staged without slicing
         summary = run_job(apart, runner, until="sections")
     assert summary.skipped == ["ingest"]
-    for a, b in zip(sections(fused.store), sections(apart.store), strict=True):
-        assert a.tobytes() == b.tobytes()
+    assert_same_sections(fused.store, apart.store)
     assert not (tmp_path / "fused.zarr" / "_staging").exists()
 
 
 def test_a_lost_staged_tile_is_sliced_again(job, tmp_path):
     """A store whose ingest finished but lost one staged tile (say, a scratch clean-up): the
     sections stage slices that tile from ``points/`` and the sections are the same."""
-    from pipeline.job import open_or_create
-    from pipeline.stages import ingest as ingest_stage
-
     ref = dataclasses.replace(job, store=str(tmp_path / "ref.zarr"))
     cfg = dataclasses.replace(job, store=str(tmp_path / "lost.zarr"))
     with Runner("sync") as runner:
         run_job(ref, runner, until="sections")
-        store, _ = open_or_create(cfg, force=False)
-        slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
-        _plans, results = ingest_stage.run_ingest(cfg, store, runner, slicing=slicing)
-        store.mark_complete("ingest", {"points": sum(r.points for r in results)})
-        store.clear_ledger("ingest")
+        store = ingested_with_staged_tiles(cfg, runner)
         assert store.staged_meta("sections/s0-t2") is not None
         shutil.rmtree(tmp_path / "lost.zarr" / "_staging" / "sections" / "s0-t2")
         summary = run_job(cfg, runner, until="sections")
     assert summary.skipped == ["ingest"]
-    for a, b in zip(sections(ref.store), sections(cfg.store), strict=True):
-        assert a.tobytes() == b.tobytes()
+    assert_same_sections(ref.store, cfg.store)
 
 
 def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
     """A piece staged as float64 world metres (the previous staging, left by an interrupted
     run) gives the same sections bit for bit; one staged from another origin is converted."""
-    from pipeline.job import open_or_create
-    from pipeline.stages import ingest as ingest_stage
     from pipeline.stages.sections import _staged_offsets, sections_origin
     from storage.store import from_stored, to_stored
 
@@ -83,10 +91,7 @@ def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
     cfg = dataclasses.replace(job, store=str(tmp_path / "old.zarr"))
     with Runner("sync") as runner:
         run_job(ref, runner, until="sections")
-        store, _ = open_or_create(cfg, force=False)
-        slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
-        _plans, results = ingest_stage.run_ingest(cfg, store, runner, slicing=slicing)
-        store.mark_complete("ingest", {"points": sum(r.points for r in results)})
+        store = ingested_with_staged_tiles(cfg, runner)
         origin = sections_origin(store)
         meta = store.staged_meta("sections/s0-t1")
         off = store.read_staged("sections/s0-t1", ["xyz"], 0, int(np.sum(meta["counts"])))["xyz"]
@@ -96,8 +101,7 @@ def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
                            attrs=attrs)
         summary = run_job(cfg, runner, until="sections")
     assert summary.skipped == ["ingest"]
-    for a, b in zip(sections(ref.store), sections(cfg.store), strict=True):
-        assert a.tobytes() == b.tobytes()
+    assert_same_sections(ref.store, cfg.store)
     other = (origin[0] + 3.0, origin[1] - 2.0, origin[2] + 0.5)
     moved = to_stored(from_stored(off, origin), other)
     back = _staged_offsets(moved, list(other), origin)

@@ -1,7 +1,7 @@
 """The map frame: world points to (theta, z, r) about the furnace axis (DESIGN.md section 4).
 
 For a world point q, with v = q - point:  z = v . direction + point_z / direction_z;
-theta = atan2(v . e2, v . e1) wrapped to [0, 2 pi), where e1 is world +x made perpendicular to
+theta = atan2(v . e2, v . e1) wrapped to [0, 2 pi) (``turn_angle``), where e1 is world +x made perpendicular to
 the axis and normalised and e2 = direction x e1; r is the distance of q from the axis line.
 
 z is the distance along the axis from the point where the axis crosses world height 0: it is
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_ieee, ngjit_inline
 
 TWO_PI = 2.0 * np.pi
 
@@ -73,7 +73,8 @@ class AxisFrame:
         theta = np.empty(flat.shape[0])
         z = np.empty(flat.shape[0])
         r = np.empty(flat.shape[0])
-        _to_cylindrical(flat, p, e1, e2, d, theta, z, r)
+        _axis_components(flat, p, e1, e2, d, theta, z, r)
+        polar_in_place(theta, r, flat.shape[0])
         return theta.reshape(shape), z.reshape(shape), r.reshape(shape)
 
     def to_world(self, theta: np.ndarray, z: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -88,20 +89,66 @@ class AxisFrame:
         return foot + r[..., None] * radial
 
 
+# atan(x) = x + x s (-1/3 + s/5 - s^2/7 + ...), s = x^2, for |x| <= tan(pi/8): the series to
+# s^19 / 39 (the next term is below 4e-17 there), in Horner form written out (a loop over a
+# tuple of coefficients keeps numba from vectorising the caller)
+_TAN_PI_8 = 0.41421356237309503
+_PI_4 = 0.25 * np.pi
+_PI_2 = 0.5 * np.pi
+
+
+@ngjit_inline
+def _atan_octant(x):  # pragma: no cover - compiled
+    s = x * x
+    p = ((((((((-1.0 / 39 * s + 1.0 / 37) * s - 1.0 / 35) * s + 1.0 / 33) * s - 1.0 / 31) * s
+              + 1.0 / 29) * s - 1.0 / 27) * s + 1.0 / 25) * s - 1.0 / 23)
+    p = ((((((((((p * s + 1.0 / 21) * s - 1.0 / 19) * s + 1.0 / 17) * s - 1.0 / 15) * s
+                + 1.0 / 13) * s - 1.0 / 11) * s + 1.0 / 9) * s - 1.0 / 7) * s + 1.0 / 5) * s
+         - 1.0 / 3)
+    return x + x * s * p
+
+
+@ngjit_inline
+def turn_angle(b, a):  # pragma: no cover - compiled
+    """atan2(b, a) wrapped to [0, 2 pi), without branches so that a loop of it vectorises
+    (libm's atan2 is a call per point, ~4x the time here); within 1e-15 rad of libm's.
+    atan2(+-0, +-0) = 0 (libm's is pi for a = -0); a non-finite input gives NaN."""
+    ax = abs(a)
+    ay = abs(b)
+    mx = max(ax, ay)
+    mn = min(ax, ay)
+    # the first octant's angle mn / mx, reduced to |x| <= tan(pi / 8)
+    big = mn > _TAN_PI_8 * mx
+    num = mn - mx if big else mn
+    den = mn + mx if big else mx
+    den = den if mx > 0.0 else 1.0
+    t = _atan_octant(num / den) + (_PI_4 if big else 0.0)
+    t = _PI_2 - t if ay > ax else t
+    t = np.pi - t if a < 0.0 else t
+    t = TWO_PI - t if b < 0.0 else t
+    t = t - TWO_PI if t >= TWO_PI else t
+    return t + 0.0 * (a + b)  # NaN (and inf - inf) propagate
+
+
+@ngjit_ieee
+def polar_in_place(a, b, n):  # pragma: no cover - compiled
+    """The first ``n`` (a, b) to (theta, r): a[i] = turn_angle(b[i], a[i]), b[i] = hypot."""
+    for i in range(n):
+        x = a[i]
+        y = b[i]
+        a[i] = turn_angle(y, x)
+        b[i] = np.sqrt(x * x + y * y)
+
+
 @ngjit
-def _to_cylindrical(xyz, p, e1, e2, d, theta, z, r):  # pragma: no cover - compiled
+def _axis_components(xyz, p, e1, e2, d, a, z, b):  # pragma: no cover - compiled
+    # the components about the axis; theta and r follow in polar_in_place, a loop that
+    # vectorises (tasks.raster._cylindrical_finite does the same arithmetic, term for term)
     z0 = p[2] / d[2]
     for i in range(xyz.shape[0]):
         vx = xyz[i, 0] - p[0]
         vy = xyz[i, 1] - p[1]
         vz = xyz[i, 2] - p[2]
-        a = vx * e1[0] + vy * e1[1] + vz * e1[2]
-        b = vx * e2[0] + vy * e2[1] + vz * e2[2]
-        t = np.arctan2(b, a)
-        if t < 0.0:
-            t += 2.0 * np.pi
-        if t >= 2.0 * np.pi:
-            t -= 2.0 * np.pi
-        theta[i] = t
+        a[i] = vx * e1[0] + vy * e1[1] + vz * e1[2]
+        b[i] = vx * e2[0] + vy * e2[1] + vz * e2[2]
         z[i] = vx * d[0] + vy * d[1] + vz * d[2] + z0
-        r[i] = np.sqrt(a * a + b * b)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from tasks._jit import ngjit
-from tasks.frame import AxisFrame
+from tasks.frame import AxisFrame, polar_in_place
 
 __all__ = [
     "BandOrder",
@@ -585,12 +585,12 @@ def group_by_chunk(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 @ngjit
-def _cylindrical_finite(xyz, o, p, e1, e2, d, theta, z, r):  # pragma: no cover - compiled
-    # tasks.frame._to_cylindrical's arithmetic, term for term (the same bits), on the rows whose
-    # x is finite, of the points o + float64(xyz) (o = 0 leaves float64 points as they are:
-    # x + 0.0 is x, and -0.0 + 0.0 = 0.0 gives the same v); returns how many
+def _cylindrical_finite(xyz, o, p, e1, e2, d, a, z, b):  # pragma: no cover - compiled
+    # tasks.frame._axis_components's arithmetic, term for term (the same bits), on the rows
+    # whose x is finite, of the points o + float64(xyz) (o = 0 leaves float64 points as they
+    # are: x + 0.0 is x, and -0.0 + 0.0 = 0.0 gives the same v); returns how many. theta and r
+    # follow in tasks.frame.polar_in_place.
     z0 = p[2] / d[2]
-    two_pi = 2.0 * np.pi
     n = 0
     for i in range(xyz.shape[0]):
         x = np.float64(xyz[i, 0]) + o[0]
@@ -599,16 +599,9 @@ def _cylindrical_finite(xyz, o, p, e1, e2, d, theta, z, r):  # pragma: no cover 
         vx = x - p[0]
         vy = (np.float64(xyz[i, 1]) + o[1]) - p[1]
         vz = (np.float64(xyz[i, 2]) + o[2]) - p[2]
-        a = vx * e1[0] + vy * e1[1] + vz * e1[2]
-        b = vx * e2[0] + vy * e2[1] + vz * e2[2]
-        t = np.arctan2(b, a)
-        if t < 0.0:
-            t += two_pi
-        if t >= two_pi:
-            t -= two_pi
-        theta[n] = t
+        a[n] = vx * e1[0] + vy * e1[1] + vz * e1[2]
+        b[n] = vx * e2[0] + vy * e2[1] + vz * e2[2]
         z[n] = vx * d[0] + vy * d[1] + vz * d[2] + z0
-        r[n] = np.sqrt(a * a + b * b)
         n += 1
     return n
 
@@ -650,6 +643,7 @@ def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray,
     z = np.empty(flat.shape[0])
     r = np.empty(flat.shape[0])
     n = int(_cylindrical_finite(flat, o, p, e1, e2, d, theta, z, r))
+    polar_in_place(theta, r, n)
     return theta[:n], z[:n], r[:n]
 
 

@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # the repository
 
-from common import WORK, median, simulated, worker_peak_rss_mb, write_results  # noqa: E402
+from common import WORK, clear_store, median, simulated, worker_peak_rss_mb, write_results  # noqa: E402
 
 
 def pandas_parse(files: list[Path]) -> tuple[float, int]:
@@ -82,6 +82,7 @@ def run_size(points: int, repeats: int, workers: int) -> dict:
     stats = {}
     with Runner(None, workers=workers) as runner:
         for _ in range(repeats):
+            clear_store(cfg.store)
             summary = run_job(cfg, runner, force=True, until="sections")
             ingest_t.append(summary.times_s["ingest"])
             slice_t.append(summary.times_s["sections"])

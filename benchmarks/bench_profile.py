@@ -27,7 +27,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # the repository
 
-from common import WORK, simulated, write_results  # noqa: E402
+from common import WORK, clear_store, simulated, write_results  # noqa: E402
 
 
 def _prefix(key: Any) -> str:
@@ -77,6 +77,7 @@ def main() -> None:
     with Runner(None, workers=args.workers) as runner:
         cpu = runner.client.run(time.process_time)  # a worker's CPU seconds so far
         for r in range(args.repeats):
+            clear_store(cfg.store)
             driver0 = time.process_time()
             with get_task_stream(runner.client) as ts:
                 t0 = time.perf_counter()

@@ -36,7 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # the repository
 
-from common import WORK, median, simulated, worker_peak_rss_mb, write_results  # noqa: E402
+from common import WORK, clear_store, median, simulated, worker_peak_rss_mb, write_results  # noqa: E402
 
 
 def cloudcompare_load(files: list[Path]) -> float | None:
@@ -82,6 +82,7 @@ def main() -> None:
     stats: dict = {}
     with Runner(None, workers=args.workers) as runner:
         for _ in range(args.repeats):
+            clear_store(cfg.store)
             t0 = time.perf_counter()
             summary = run_job(cfg, runner, force=True)
             totals.append(time.perf_counter() - t0)
@@ -138,6 +139,7 @@ def each_method(args: argparse.Namespace) -> None:
         for round_ in range(args.repeats + 1):   # round 0 warms the workers up, not counted
             for m in methods:
                 cfg = dataclasses.replace(base, methods=(m,))
+                clear_store(cfg.store)
                 t0 = time.perf_counter()
                 summary = run_job(cfg, runner, force=True)
                 if round_:

@@ -45,6 +45,15 @@ def worker_peak_rss_mb(client: Any) -> dict[str, float]:
     return {k: round(v, 1) for k, v in client.run(_peak).items()}
 
 
+def clear_store(url: str) -> None:
+    """Delete a store a previous run left, before the clock starts: a timed ``run_job(...,
+    force=True)`` then measures the job, not the deletion (0.1-0.5 s at 60 M points here)."""
+    from storage.store import remove_store, store_exists
+
+    if store_exists(url):
+        remove_store(url)
+
+
 def median(xs: list[float]) -> float:
     return float(statistics.median(xs))
 

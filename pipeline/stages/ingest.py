@@ -59,7 +59,8 @@ class Slicing:
 @dataclass(frozen=True, slots=True)
 class ChunkJob:
     """One ingest task: chunk ``chunk`` of scan ``plan.k``, read as columns [lo, hi) (the chunk
-    plus the slicing halo) from bytes [start_byte, stop_byte)."""
+    plus the slicing halo) from bytes [start_byte, stop_byte); with ``sections_origin`` (the
+    store's, ``pipeline.stages.sections.sections_origin``), it also stages its sections tile."""
 
     plan: ScanPlan
     chunk: int
@@ -67,6 +68,7 @@ class ChunkJob:
     hi: int
     start_byte: int
     stop_byte: int
+    sections_origin: tuple[float, float, float] | None = None
 
     @property
     def key(self) -> str:
@@ -87,15 +89,18 @@ def regroup(header: ScanHeader, chunk_points: int) -> ScanHeader:
     return dataclasses.replace(header, chunk_columns=per, chunk_offsets=grouped)
 
 
-def chunk_jobs(plan: ScanPlan, columns_header: ScanHeader, halo: bool) -> list[ChunkJob]:
-    """The scan's ingest tasks; ``columns_header`` is its one-column-per-entry index."""
+def chunk_jobs(plan: ScanPlan, columns_header: ScanHeader,
+               sections_origin: tuple[float, float, float] | None = None) -> list[ChunkJob]:
+    """The scan's ingest tasks; ``columns_header`` is its one-column-per-entry index. With
+    ``sections_origin``, each also reads its tile's halo and stages the tile."""
     h = plan.header
     offsets = columns_header.chunk_offsets
     jobs = []
     for c in range(plan.n_chunks):
         c0, c1 = h.chunk_columns_range(c)
-        lo, hi = tile_block_range(c0, c1, h.columns) if halo else (c0, c1)
-        jobs.append(ChunkJob(plan, c, lo, hi, int(offsets[lo]), int(offsets[hi])))
+        lo, hi = tile_block_range(c0, c1, h.columns) if sections_origin else (c0, c1)
+        jobs.append(ChunkJob(plan, c, lo, hi, int(offsets[lo]), int(offsets[hi]),
+                             sections_origin))
     return jobs
 
 
@@ -148,8 +153,11 @@ def ingest_chunk(job: ChunkJob, store_url: str, slicing: Slicing | None) -> Inge
     store.write_points(plan.k, c0, stored[own], data.intensity[own],
                        None if data.rgb is None else data.rgb[own])
     if slicing is not None:
+        if job.sections_origin is None:
+            raise ValueError(f"ingest task {job.key} stages a sections tile without the "
+                             "sections' origin")
         stage_tile(store, TileJob(plan.k, chunk, c0, c1, h.columns), data.xyz, job.lo,
-                   slicing.interval_m, slicing.jump_factor, sections_origin(store))
+                   slicing.interval_m, slicing.jump_factor, job.sections_origin)
     missing = int(np.isnan(stored[own][..., 0]).sum())
     n_own = (c1 - c0) * h.rows
     result = IngestResult(plan.k, chunk, n_own - missing, missing)
@@ -178,6 +186,7 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
         chunk_order: list[ChunkJob] = []
         todo: list[ChunkJob] = []
         next_file = 0
+        origin = None  # the sections' origin: scan 0's, once its arrays exist
         for i, headers in index.completed():
             per_file[i] = headers
             # scans are numbered in job order: go on only while the files before are indexed
@@ -186,17 +195,21 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
                     p = ScanPlan(len(plans), regroup(h, cfg.ingest.chunk_points))
                     _check_plan(p)
                     plans.append(p)
-                    jobs = chunk_jobs(p, h, slicing is not None)
-                    chunk_order += jobs
                     marker = f"arrays-s{p.k}"
-                    if marker in done:
-                        todo += [j for j in jobs if j.key not in done]
-                    else:  # new (or torn) arrays: every chunk of the scan is written again
+                    fresh_arrays = marker not in done
+                    if fresh_arrays:  # new (or torn) arrays: every chunk of the scan is written
                         create_point_arrays(store, [p])
                         store.mark_task_done(STAGE, marker, {})
+                    if slicing is not None and origin is None:
+                        origin = sections_origin(store)  # read once here, not in every task
+                    jobs = chunk_jobs(p, h, origin)
+                    chunk_order += jobs
+                    if fresh_arrays:
                         for j in jobs:
                             done.pop(j.key, None)
                         todo += jobs
+                    else:
+                        todo += [j for j in jobs if j.key not in done]
                 next_file += 1
             if runner.distributed:  # start them now, beside the files still being indexed
                 ingest.extend(todo)

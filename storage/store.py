@@ -83,6 +83,13 @@ DENSE = {"write_empty_chunks": True}
 SECTION_READ_POINTS = 262144
 
 
+def _dense(a: Any) -> zarr.Array:
+    """``a`` written without the empty-chunk test. The runtime config given at creation (``DENSE``)
+    is not kept in the metadata: a reopened array tests every chunk against its fill value
+    (NaN-aware, ~3 passes over the chunk: a third of a points write) before writing it."""
+    return a.with_config(DENSE)
+
+
 def _fs_and_path(url: str) -> tuple[fsspec.AbstractFileSystem, str]:
     fs, path = fsspec.core.url_to_fs(str(url))
     return fs, path
@@ -292,10 +299,10 @@ class FurnaceStore:
                              f"not {xyz.dtype}")
         g = self.scan_group(k)
         c1 = c0 + xyz.shape[0]
-        g["xyz"][c0:c1] = xyz
-        g["intensity"][c0:c1] = intensity
+        _dense(g["xyz"])[c0:c1] = xyz
+        _dense(g["intensity"])[c0:c1] = intensity
         if rgb is not None and "rgb" in g:
-            g["rgb"][c0:c1] = rgb
+            _dense(g["rgb"])[c0:c1] = rgb
 
     def read_xyz(self, k: int, c0: int, c1: int) -> np.ndarray:
         """World coordinates of columns [c0, c1) of scan k, (c1 - c0, rows, 3) float64."""
@@ -371,9 +378,9 @@ class FurnaceStore:
                              f"(to_stored), not {offsets.dtype}")
         g = self.root["sections"]
         stop = start + offsets.shape[0]
-        g["xyz"][start:stop] = offsets
-        g["plane"][start:stop] = plane
-        g["scan"][start:stop] = scan
+        _dense(g["xyz"])[start:stop] = offsets
+        _dense(g["plane"])[start:stop] = plane
+        _dense(g["scan"])[start:stop] = scan
 
     def section_origin(self) -> tuple[float, ...]:
         """The world origin of the stored section points."""

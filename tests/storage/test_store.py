@@ -121,3 +121,22 @@ def test_a_short_staged_file_is_an_error_not_fewer_rows(tmp_path):
     with pytest.raises(StoreError, match="holds 5 of the 10"):
         store.read_staged("a/b", ["x"], 0, 10)
     np.testing.assert_array_equal(store.read_staged("a/b", ["x"], 1, 4)["x"], [1.0, 2.0, 3.0])
+
+
+def test_points_of_only_missing_returns_are_written_by_a_reopened_store(tmp_path):
+    """A chunk of nothing but NaN (a column range of missing returns) is a chunk file like any
+    other, also when a task reopens the store (the creation's ``write_empty_chunks`` is not kept
+    in the metadata), so a reader cannot tell it from a chunk no task wrote."""
+    url = str(tmp_path / "s.zarr")
+    FurnaceStore.create(url, attrs={}).create_points(
+        0, columns=6, rows=4, chunk_columns=3, has_rgb=False, origin=(1.0, 2.0, 3.0), attrs={})
+    task = FurnaceStore.open(url, mode="r+")
+    nan = np.full((3, 4, 3), np.nan, dtype=np.float32)
+    task.write_points(0, 0, nan, np.full((3, 4), np.nan, dtype=np.float32), None)
+    pts = np.arange(36, dtype=np.float32).reshape(3, 4, 3)
+    task.write_points(0, 3, pts, np.ones((3, 4), dtype=np.float32), None)
+    g = FurnaceStore.open(url).scan_group(0)
+    for name in ("xyz", "intensity"):
+        assert g[name].nchunks_initialized == 2, name
+    np.testing.assert_array_equal(g["xyz"][3:6], pts)
+    assert np.isnan(g["xyz"][0:3]).all()

@@ -130,6 +130,11 @@ class Piece:
     plane: int    # plane index i (0-based) of these rows
     scan: int
 
+    def __reduce__(self) -> tuple[type[Piece], tuple[str, int, int, int, int, int]]:
+        # ~10^5 of them go to the workers twice (circle fits, sections writes) at 446 M
+        # points: the dataclass's own pickling (fields() per object) took 4x the time
+        return Piece, (self.key, self.src, self.n, self.dst, self.plane, self.scan)
+
 
 def layout(results: list[TileResult], jobs: list[TileJob]) -> tuple[int, np.ndarray, list[Piece]]:
     """Global CSR layout: (k0, offsets over planes, pieces in output order)."""

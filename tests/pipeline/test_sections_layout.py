@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from pipeline.stages.sections import Piece, TileJob, TileResult, layout, split_pieces
@@ -75,3 +77,12 @@ def test_the_pieces_of_a_plane_group_are_those_of_its_rows():
             want = [p for p in pieces if start <= p.dst < stop]
             assert writes.pieces_of(start, stop) == want
             assert sum(p.n for p in want) == stop - start
+
+
+def test_pieces_go_to_a_worker_and_back_unchanged():
+    import pickle
+
+    pieces = [Piece("sections-s3-c7", 11, 5, 40_000_000_000, 812, 3), Piece("t", 0, 0, 0, 0, 0)]
+    back = pickle.loads(pickle.dumps(pieces))
+    assert back == pieces
+    assert [dataclasses.astuple(p) for p in back] == [dataclasses.astuple(p) for p in pieces]

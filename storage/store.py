@@ -85,8 +85,8 @@ SECTION_READ_POINTS = 262144
 
 def _dense(a: Any) -> zarr.Array:
     """``a`` written without the empty-chunk test. The runtime config given at creation (``DENSE``)
-    is not kept in the metadata: a reopened array tests every chunk against its fill value
-    (NaN-aware, ~3 passes over the chunk: a third of a points write) before writing it."""
+    is not kept in the metadata: a reopened array compares every chunk with its fill value
+    (NaN-aware: 5.5 ms of a 24 MB chunk of points) before writing it."""
     return a.with_config(DENSE)
 
 

@@ -1,8 +1,9 @@
 """The map frame: world points to (theta, z, r) about the furnace axis (DESIGN.md section 4).
 
 For a world point q, with v = q - point:  z = v . direction + point_z / direction_z;
-theta = atan2(v . e2, v . e1) wrapped to [0, 2 pi) (``turn_angle``), where e1 is world +x made perpendicular to
-the axis and normalised and e2 = direction x e1; r is the distance of q from the axis line.
+theta = atan2(v . e2, v . e1) wrapped to [0, 2 pi) (``turn_angle``), where e1 is world +x made
+perpendicular to the axis and normalised and e2 = direction x e1; r is the distance of q from
+the axis line.
 
 z is the distance along the axis from the point where the axis crosses world height 0: it is
 the world height for a vertical axis, does not depend on which point of the line is stored, and

@@ -227,8 +227,10 @@ def _slice_column(block, b, c, total, h, f2, kc, kn, fill, start,  # noqa: ANN00
     """Count (fill=False) or write (fill=True) the crossings of column c (block column b).
 
     kc and kn hold the plane floors of columns c and c + 1 (see ``_plane_floors``). Returns the
-    number of crossings.
+    number of crossings; when writing, -1 as soon as one would go past the outputs' rows (the
+    rows written so far are then to be written again, into larger outputs).
     """
+    cap = out_plane.shape[0]
     rows = block.shape[1]
     col = block[b]
     has_next = c + 1 < total
@@ -255,6 +257,8 @@ def _slice_column(block, b, c, total, h, f2, kc, kn, fill, start,  # noqa: ANN00
                     n2 = _len2(col, j + 1, col, j + 2)
                 if not _is_jump(e2, n1, n2, f2):
                     if fill:
+                        if n + abs(k_b - k_a) > cap:
+                            return -1
                         n = _emit(col, j, col, j + 1, k_a, k_b, h, c, n,
                                   out_xyz, out_plane, out_col)
                     else:
@@ -272,6 +276,8 @@ def _slice_column(block, b, c, total, h, f2, kc, kn, fill, start,  # noqa: ANN00
                     n2 = _len2(nxt, j, right2, j)
                 if not _is_jump(e2, n1, n2, f2):
                     if fill:
+                        if n + abs(k_h - k_a) > cap:
+                            return -1
                         n = _emit(col, j, nxt, j, k_a, k_h, h, c, n,
                                   out_xyz, out_plane, out_col)
                     else:
@@ -329,10 +335,10 @@ def _fill_sections(block, b0, c0, n_owned, total, h, inv_h, f2, starts,  # noqa:
 
 @ngjit
 def _slice_sequential(block, b0, c0, n_owned, total, h, inv_h, f2, cap):  # noqa: ANN001
-    """Both passes column by column on one thread: each column is counted and then written
-    while its points are in cache, its plane floors found once, into outputs that grow by
-    doubling from ``cap`` rows. Returns (xyz, plane, column, n, bad) with ``bad`` the first
-    owned column (0-based) whose floors are out of range, or -1."""
+    """One pass column by column on one thread: each column's plane floors found once and its
+    crossings written straight into outputs that grow by doubling from ``cap`` rows (a column
+    that would overflow them is written again after they grew). Returns (xyz, plane, column, n,
+    bad) with ``bad`` the first owned column (0-based) whose floors are out of range, or -1."""
     rows = block.shape[1]
     out_xyz = np.empty((cap, 3))
     out_plane = np.empty(cap, np.int64)
@@ -347,10 +353,10 @@ def _slice_sequential(block, b0, c0, n_owned, total, h, inv_h, f2, cap):  # noqa
             bad |= _plane_floors(block[b0 + i + 1], h, inv_h, kn)
         if bad:
             return out_xyz, out_plane, out_col, n, i
-        m = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, False, 0,
+        m = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, True, n,
                           out_xyz, out_plane, out_col)
-        if n + m > out_plane.shape[0]:
-            grown = max(2 * out_plane.shape[0], n + m)
+        while m < 0:  # the outputs were full: grow them, and write the column again
+            grown = 2 * out_plane.shape[0] + rows
             xyz2 = np.empty((grown, 3))
             plane2 = np.empty(grown, np.int64)
             col2 = np.empty(grown, np.int32)
@@ -358,9 +364,8 @@ def _slice_sequential(block, b0, c0, n_owned, total, h, inv_h, f2, cap):  # noqa
             plane2[:n] = out_plane[:n]
             col2[:n] = out_col[:n]
             out_xyz, out_plane, out_col = xyz2, plane2, col2
-        if m:
-            _slice_column(block, b0 + i, c, total, h, f2, kc, kn, True, n,
-                          out_xyz, out_plane, out_col)
+            m = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, True, n,
+                              out_xyz, out_plane, out_col)
         n += m
         kc, kn = kn, kc
     return out_xyz, out_plane, out_col, n, -1

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import dataclasses
+import pickle
 
 import numpy as np
 
@@ -80,9 +80,5 @@ def test_the_pieces_of_a_plane_group_are_those_of_its_rows():
 
 
 def test_pieces_go_to_a_worker_and_back_unchanged():
-    import pickle
-
     pieces = [Piece("sections-s3-c7", 11, 5, 40_000_000_000, 812, 3), Piece("t", 0, 0, 0, 0, 0)]
-    back = pickle.loads(pickle.dumps(pieces))
-    assert back == pieces
-    assert [dataclasses.astuple(p) for p in back] == [dataclasses.astuple(p) for p in pieces]
+    assert pickle.loads(pickle.dumps(pieces)) == pieces

@@ -84,9 +84,8 @@ SECTION_READ_POINTS = 262144
 
 
 def _dense(a: Any) -> zarr.Array:
-    """``a`` written without the empty-chunk test. The runtime config given at creation (``DENSE``)
-    is not kept in the metadata: a reopened array compares every chunk with its fill value
-    (NaN-aware: 5.5 ms of a 24 MB chunk of points) before writing it."""
+    """``a`` with :data:`DENSE`'s config: the runtime config given at creation is not kept in the
+    metadata, so a reopened array would test every chunk it writes again."""
     return a.with_config(DENSE)
 
 

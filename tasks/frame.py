@@ -74,7 +74,7 @@ class AxisFrame:
         theta = np.empty(flat.shape[0])
         z = np.empty(flat.shape[0])
         r = np.empty(flat.shape[0])
-        _axis_components(flat, p, e1, e2, d, theta, z, r)
+        axis_components(flat, np.zeros(3), p, e1, e2, d, theta, z, r, False)
         polar_in_place(theta, r, flat.shape[0])
         return theta.reshape(shape), z.reshape(shape), r.reshape(shape)
 
@@ -142,14 +142,23 @@ def polar_in_place(a, b, n):  # pragma: no cover - compiled
 
 
 @ngjit
-def _axis_components(xyz, p, e1, e2, d, a, z, b):  # pragma: no cover - compiled
-    # the components about the axis; theta and r follow in polar_in_place, a loop that
-    # vectorises (tasks.raster._cylindrical_finite does the same arithmetic, term for term)
+def axis_components(xyz, o, p, e1, e2, d, a, z, b, finite_only):  # pragma: no cover - compiled
+    """The components about the axis of the points o + float64(xyz[i]) (float32 offsets from an
+    origin o, or float64 world points with o = 0: x + 0.0 is x, and -0.0 + 0.0 = 0.0 gives the
+    same v): a = v . e1, b = v . e2 and z, from row 0 on; with ``finite_only``, only of the rows
+    whose x is finite, packed. Returns how many rows were written. theta and r follow in
+    :func:`polar_in_place`, a loop of its own that vectorises."""
     z0 = p[2] / d[2]
+    n = 0
     for i in range(xyz.shape[0]):
-        vx = xyz[i, 0] - p[0]
-        vy = xyz[i, 1] - p[1]
-        vz = xyz[i, 2] - p[2]
-        a[i] = vx * e1[0] + vy * e1[1] + vz * e1[2]
-        b[i] = vx * e2[0] + vy * e2[1] + vz * e2[2]
-        z[i] = vx * d[0] + vy * d[1] + vz * d[2] + z0
+        x = np.float64(xyz[i, 0]) + o[0]
+        if finite_only and not np.isfinite(x):
+            continue
+        vx = x - p[0]
+        vy = (np.float64(xyz[i, 1]) + o[1]) - p[1]
+        vz = (np.float64(xyz[i, 2]) + o[2]) - p[2]
+        a[n] = vx * e1[0] + vy * e1[1] + vz * e1[2]
+        b[n] = vx * e2[0] + vy * e2[1] + vz * e2[2]
+        z[n] = vx * d[0] + vy * d[1] + vz * d[2] + z0
+        n += 1
+    return n

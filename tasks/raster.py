@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from tasks._jit import ngjit
-from tasks.frame import AxisFrame, polar_in_place
+from tasks.frame import AxisFrame, axis_components, polar_in_place
 
 __all__ = [
     "BandOrder",
@@ -584,28 +584,6 @@ def group_by_chunk(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 # band by band.
 
 
-@ngjit
-def _cylindrical_finite(xyz, o, p, e1, e2, d, a, z, b):  # pragma: no cover - compiled
-    # tasks.frame._axis_components's arithmetic, term for term (the same bits), on the rows
-    # whose x is finite, of the points o + float64(xyz) (o = 0 leaves float64 points as they
-    # are: x + 0.0 is x, and -0.0 + 0.0 = 0.0 gives the same v); returns how many. theta and r
-    # follow in tasks.frame.polar_in_place.
-    z0 = p[2] / d[2]
-    n = 0
-    for i in range(xyz.shape[0]):
-        x = np.float64(xyz[i, 0]) + o[0]
-        if not np.isfinite(x):
-            continue
-        vx = x - p[0]
-        vy = (np.float64(xyz[i, 1]) + o[1]) - p[1]
-        vz = (np.float64(xyz[i, 2]) + o[2]) - p[2]
-        a[n] = vx * e1[0] + vy * e1[1] + vz * e1[2]
-        b[n] = vx * e2[0] + vy * e2[1] + vz * e2[2]
-        z[n] = vx * d[0] + vy * d[1] + vz * d[2] + z0
-        n += 1
-    return n
-
-
 def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray,
                        origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray,
                                                                   np.ndarray]:
@@ -642,7 +620,7 @@ def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray,
     theta = np.empty(flat.shape[0])
     z = np.empty(flat.shape[0])
     r = np.empty(flat.shape[0])
-    n = int(_cylindrical_finite(flat, o, p, e1, e2, d, theta, z, r))
+    n = int(axis_components(flat, o, p, e1, e2, d, theta, z, r, True))
     polar_in_place(theta, r, n)
     return theta[:n], z[:n], r[:n]
 

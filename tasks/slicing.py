@@ -43,8 +43,8 @@ whole-grid output bit for bit, for any tile width.
 
 Kernels: on several numba threads, two passes over the owned columns (count the crossings of
 each column, prefix sum, fill an exactly sized output), ``prange`` over chunks of 16 columns; on
-one thread (a Dask worker), one pass that counts and then writes each column in turn, into
-outputs that grow as needed. Each column's plane floors K(z) are computed once (a vectorised
+one thread (a Dask worker), one pass that writes each column in turn, into outputs that grow
+as needed. Each column's plane floors K(z) are computed once (a vectorised
 loop) and reused by its left neighbour's horizontal edges; edge lengths and the jump test are
 evaluated only for edges that cross a plane. Each column writes only its own output range, so
 the output does not depend on the number of threads or on the chunking.
@@ -483,9 +483,9 @@ def slice_grid(
     f2 = f * f
     b0 = c0 - start
     if nb.get_num_threads() == 1:
-        # one thread (a Dask worker's): one pass, each column counted and written while in
-        # cache (a 1.66 M point tile 60 -> 34 ms); the outputs start at half the grid points
-        # (the simulated furnaces give 30-50 %) and grow when a tile gives more
+        # one thread (a Dask worker's): one pass, each column written once (a 1.66 M point
+        # tile 60 -> 30-33 ms against the two passes); the outputs start at half the grid
+        # points (the simulated furnaces give 30-50 %) and grow when a tile gives more
         out_xyz, out_plane, out_col, n, bad_i = _slice_sequential(
             arr, b0, c0, n_owned, total, h, inv_h, f2, n_owned * rows // 2 + 1024)
         if bad_i >= 0:

@@ -31,13 +31,21 @@ LOCAL_SCHEDULERS = ("sync", "threads")
 WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1"}
 
 
-#: glibc's malloc thresholds in the workers, set before they start. Dask's nanny sets
-#: MALLOC_TRIM_THRESHOLD_=65536 so that workers hand freed memory back at once; but setting it
-#: also turns off glibc's dynamic thresholds, which leaves the mmap threshold at 128 KiB: every
-#: array a task allocates is then fresh pages to fault in and zero (the circle fits of the 20 M
-#: point furnace took 2.69 s instead of 2.15 s, reading its sections 0.82 s instead of 0.43 s).
-#: These are the values the dynamic thresholds reach (32 MiB mmap, twice that trim), fixed.
-WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_TRIM_THRESHOLD_": "67108864"}
+#: glibc's malloc settings in the workers, set before they start. Dask's nanny sets
+#: MALLOC_TRIM_THRESHOLD_=65536 so that workers hand freed memory back at once, which also turns
+#: off glibc's dynamic thresholds and leaves the mmap threshold at 128 KiB: every array a task
+#: allocates is then fresh pages to fault in and zero (the circle fits of the 20 M point furnace
+#: took 2.69 s instead of 2.15 s). Even at glibc's highest mmap threshold (32 MiB) the largest
+#: arrays of a task (an ingest task's PTX bytes, ~63 MB, and its float64 points; a band's map
+#: blocks) were mapped afresh by every task, and the kernel zeroed their huge pages: 5 % of all
+#: CPU time of a 60 M point run (``perf``), more on a VM whose host reclaims the guest's free
+#: pages, where a page freed for more than ~2 s costs ~10x as much to touch again. So a worker
+#: keeps what it allocates: one arena (its threads are one compute thread and Zarr's I/O and
+#: codec threads), no mmap, no trimming; the pages are reused task after task. 60 M points on 2
+#: workers, alternating, 3 rounds of 2 warm runs: 11.25 -> 10.80 s median, each worker's system
+#: time 1.9 -> 1.4 s, peak RSS 466 MB a worker.
+WORKER_MALLOC = {"MALLOC_ARENA_MAX": "1", "MALLOC_MMAP_MAX_": "0",
+                 "MALLOC_TRIM_THRESHOLD_": "4294967296", "MALLOC_TOP_PAD_": "268435456"}
 
 
 def worker_pre_spawn_env() -> dict[str, Any]:

@@ -63,17 +63,41 @@ def test_a_task_error_is_raised_as_it_was_raised(runner):
 def _worker_environment() -> dict[str, str | None]:
     import os
 
-    names = ("NUMBA_NUM_THREADS", "ZARR_THREADING__MAX_WORKERS", "MALLOC_TRIM_THRESHOLD_",
-             "MALLOC_MMAP_THRESHOLD_")
+    from pipeline.runner import WORKER_MALLOC
+
+    names = ("NUMBA_NUM_THREADS", "ZARR_THREADING__MAX_WORKERS", *WORKER_MALLOC)
     return {k: os.environ.get(k) for k in names}
 
 
+def _faults_of_two_arrays(n_bytes: int) -> tuple[int, int]:
+    """Page faults of touching an array of ``n_bytes``, then of a second one after the first
+    is freed (run in a worker, as a task would)."""
+    import resource
+
+    import numpy as np
+
+    def touch() -> int:
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        a = np.ones(n_bytes, dtype=np.uint8)
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+        del a
+        return faults
+
+    return touch(), touch()
+
+
 def test_local_workers_are_single_threaded_and_keep_freed_memory():
-    """One thread a worker for numba and Zarr's codecs, and malloc thresholds that keep freed
-    arrays for the next task (Dask's 64 KiB trim threshold makes every task fault in fresh
-    pages for its arrays)."""
+    """One thread a worker for numba and Zarr's codecs, and malloc settings that keep freed
+    arrays for the next task: a 100 MB array (larger than glibc's highest mmap threshold) freed
+    and allocated again is not faulted in again (with Dask's 64 KiB trim threshold, or glibc's
+    defaults, every such array is fresh pages)."""
+    from pipeline.runner import WORKER_MALLOC
+
     with Runner(None, workers=1) as r:
         env = r.client.run(_worker_environment)
+        faults = r.client.run(_faults_of_two_arrays, 100_000_000)
     assert list(env.values()) == [{"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1",
-                                   "MALLOC_TRIM_THRESHOLD_": "67108864",
-                                   "MALLOC_MMAP_THRESHOLD_": "33554432"}]
+                                   **WORKER_MALLOC}]
+    (first, second), = faults.values()
+    assert first > 0
+    assert second <= first // 10, (first, second)

@@ -50,7 +50,8 @@ SchedulerFileOpt = Annotated[str | None, typer.Option(
 WorkersOpt = Annotated[int | None, typer.Option(
     "--workers", min=1, help="Workers of the local cluster (default: one a core).")]
 ReportOpt = Annotated[str | None, typer.Option(
-    "--performance-report", help="Write Dask's HTML performance report to this file.")]
+    "--performance-report",
+    help="Write Dask's HTML performance report to this file (needs the dashboard extra: bokeh).")]
 
 
 @app.callback()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib.util
 import logging
 import os
 import uuid
@@ -18,6 +19,8 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol
 
 import dask
+
+from storage.errors import FurnaceError
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +49,20 @@ WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1"}
 #: time 1.9 -> 1.4 s, peak RSS 466 MB a worker.
 WORKER_MALLOC = {"MALLOC_ARENA_MAX": "1", "MALLOC_MMAP_MAX_": "0",
                  "MALLOC_TRIM_THRESHOLD_": "4294967296", "MALLOC_TOP_PAD_": "268435456"}
+
+
+#: a local cluster's housekeeping, set for its scheduler, nannies and workers: Dask's defaults
+#: wake every event loop every 20 ms (the tick), read /proc every 0.5 s (the system monitor) and
+#: every 0.1 s (the memory monitor), and sample the worker threads' stacks every 10 ms (the
+#: profiler, which only the dashboard and ``--performance-report`` show): an idle two-worker
+#: cluster took 0.28 s of CPU a worker and 0.45 s in the driver every 10 s, 0.04 and 0.10 with
+#: these (which only make the dashboard's resource plots coarser)
+LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.worker.profile.enabled": False,
+}
 
 
 def worker_pre_spawn_env() -> dict[str, Any]:
@@ -124,6 +141,9 @@ class Runner:
     def __enter__(self) -> Runner:
         if self.scheduler in LOCAL_SCHEDULERS:
             return self
+        if self.performance_report and importlib.util.find_spec("bokeh") is None:
+            raise FurnaceError(f"{self.performance_report}: Dask's performance report needs "
+                               "bokeh: pip install 'furnace-wall[dashboard]'")
         from distributed import Client, LocalCluster
 
         _quiet_distributed()
@@ -133,12 +153,16 @@ class Runner:
             self.client = Client(self.scheduler)
         else:
             n = self.workers or os.cpu_count() or 1
-            with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_pre_spawn_env()}):
+            config = {**LOCAL_CLUSTER_CONFIG,
+                      "distributed.nanny.pre-spawn-environ": worker_pre_spawn_env()}
+            if self.performance_report:  # its profile pages need the workers' profiler
+                config.pop("distributed.worker.profile.enabled", None)
+            with dask.config.set(config):
                 self.cluster = LocalCluster(
                     n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                     env=dict(WORKER_ENV), silence_logs=_worker_log_level(),
                 )
-            self.client = Client(self.cluster)
+                self.client = Client(self.cluster)
         self._stack.callback(self._close)
         if self.performance_report:
             from distributed import performance_report

@@ -101,3 +101,54 @@ def test_local_workers_are_single_threaded_and_keep_freed_memory():
     (first, second), = faults.values()
     assert first > 0
     assert second <= first // 10, (first, second)
+
+
+def _housekeeping() -> dict[str, object]:
+    import dask
+    import distributed  # noqa: F401 - its defaults join dask's config when it is imported
+
+    return {k: dask.config.get(k) for k in ("distributed.admin.tick.interval",
+                                             "distributed.admin.system-monitor.interval",
+                                             "distributed.worker.memory.monitor-interval",
+                                             "distributed.worker.profile.enabled")}
+
+
+def _tick_ms(dask_scheduler=None, dask_worker=None) -> float:
+    server = dask_scheduler if dask_scheduler is not None else dask_worker
+    return server.periodic_callbacks["tick"].callback_time
+
+
+def test_local_cluster_housekeeping_is_light_and_the_profiler_on_for_a_report(tmp_path):
+    """The local cluster's workers run with LOCAL_CLUSTER_CONFIG (its event loops, monitors
+    and profiler cost a tenth of a core a worker otherwise); a performance report needs the
+    profiler, so it stays on then; the caller's own config is left as it was."""
+    import dask
+
+    from pipeline.runner import LOCAL_CLUSTER_CONFIG
+
+    before = _housekeeping()
+    with Runner(None, workers=1) as r:
+        got, = r.client.run(_housekeeping).values()
+        ticks = r.client.run_on_scheduler(_tick_ms), *r.client.run(_tick_ms).values()
+    assert got == LOCAL_CLUSTER_CONFIG
+    assert ticks == (500, 500)  # the scheduler's (in this process) and the worker's
+    report = tmp_path / "report.html"
+    with Runner(None, workers=1, performance_report=str(report)) as r:
+        got, = r.client.run(_housekeeping).values()
+    assert got["distributed.worker.profile.enabled"] is True
+    assert report.exists()
+    assert _housekeeping() == before
+    assert dask.config.get("distributed.worker.profile.enabled") is before[
+        "distributed.worker.profile.enabled"]
+
+
+def test_a_performance_report_without_bokeh_is_a_clear_error(monkeypatch, tmp_path):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "bokeh" else real(name, *a))
+    with pytest.raises(FurnaceError, match=r"report\.html: .*needs bokeh.*furnace-wall\[dashboard\]"):
+        with Runner(None, workers=1, performance_report=str(tmp_path / "report.html")):
+            pass
+    assert not (tmp_path / "report.html").exists()

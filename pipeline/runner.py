@@ -10,6 +10,7 @@ in the task, with no retries (Dask retries only lost workers, never data errors)
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import functools
 import importlib.util
 import logging
@@ -63,6 +64,26 @@ LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
     "distributed.worker.memory.monitor-interval": "1s",
     "distributed.worker.profile.enabled": False,
 }
+
+
+#: glibc's mallopt() parameters (malloc.h) and the values :func:`keep_freed_memory` gives them:
+#: WORKER_MALLOC's, for this process (an int each: the trim threshold at its largest)
+_MALLOPT = {-8: 1, -4: 0, -1: 2**31 - 1, -2: 256 << 20}  # ARENA_MAX, MMAP_MAX, TRIM, TOP_PAD
+
+
+def keep_freed_memory() -> bool:
+    """Give this process (the driver, or the only process of a local scheduler) the workers'
+    malloc settings (:data:`WORKER_MALLOC`), through glibc's ``mallopt``: freed arrays are
+    kept for the next ones instead of being handed back and faulted in again (the map frame of
+    the fits' 1.2 M point sample, in the driver, took 109 ms a run on fresh pages and 8 ms on
+    reused ones; the 60 M point run's median moved within the machine's noise). False where the
+    C library is not glibc (nothing is changed)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return all(mallopt(ctypes.c_int(k), ctypes.c_int(v)) == 1 for k, v in _MALLOPT.items())
 
 
 def worker_pre_spawn_env() -> dict[str, Any]:
@@ -139,6 +160,7 @@ class Runner:
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> Runner:
+        keep_freed_memory()
         if self.scheduler in LOCAL_SCHEDULERS:
             return self
         if self.performance_report and importlib.util.find_spec("bokeh") is None:

@@ -152,3 +152,16 @@ def test_a_performance_report_without_bokeh_is_a_clear_error(monkeypatch, tmp_pa
         with Runner(None, workers=1, performance_report=str(tmp_path / "report.html")):
             pass
     assert not (tmp_path / "report.html").exists()
+
+
+def test_the_driver_keeps_freed_memory_too():
+    """A runner gives its own process the workers' malloc settings: on the local schedulers
+    every task runs here, and on a cluster the driver's own arrays (the fits' sample in the map
+    frame) were fresh pages each time."""
+    from pipeline.runner import keep_freed_memory
+
+    with Runner("sync"):
+        first, second = _faults_of_two_arrays(100_000_000)
+    assert keep_freed_memory()
+    assert first > 0
+    assert second <= first // 10, (first, second)

@@ -163,7 +163,9 @@ class Runner:
         keep_freed_memory()
         if self.scheduler in LOCAL_SCHEDULERS:
             return self
-        if self.performance_report and importlib.util.find_spec("bokeh") is None:
+        local = not self.scheduler_file and (not self.scheduler or self.scheduler == "local")
+        if local and self.performance_report and importlib.util.find_spec("bokeh") is None:
+            # the report is rendered by the scheduler: here, on a local cluster
             raise FurnaceError(f"{self.performance_report}: Dask's performance report needs "
                                "bokeh: pip install 'furnace-wall[dashboard]'")
         from distributed import Client, LocalCluster

@@ -151,6 +151,41 @@ def _count_newlines(v):  # pragma: no cover - compiled
 
 
 @ngjit
+def _after_nth_newline(buf, pos, end, need):  # pragma: no cover - compiled
+    """The byte after the ``need``-th LF (need >= 1) from ``buf[pos]``, and the LFs passed:
+    (end, fewer than need) when ``buf[pos:end]`` holds fewer. Eight bytes a step as in
+    :func:`_count_newlines`, then byte by byte within the word that holds it."""
+    n = 0
+    nw = (end - pos) // 8
+    words = buf[pos: pos + nw * 8].view(np.uint64)
+    for j in range(nw):
+        x = words[j] ^ _NL8
+        t = ~(((x & _LO7) + _LO7) | x | _LO7)
+        b = t >> np.uint64(7)
+        b += b >> np.uint64(8)
+        b += b >> np.uint64(16)
+        b += b >> np.uint64(32)
+        c = np.int64(b & np.uint64(0xFF))
+        if n + c >= need:
+            i = pos + 8 * j
+            while True:
+                if buf[i] == _NL:
+                    n += 1
+                    if n == need:
+                        return i + 1, n
+                i += 1
+        n += c
+    i = pos + nw * 8
+    while i < end:
+        if buf[i] == _NL:
+            n += 1
+            if n == need:
+                return i + 1, n
+        i += 1
+    return end, n
+
+
+@ngjit
 def _find_byte(buf, start, end, byte):  # pragma: no cover - compiled
     for i in range(start, end):
         if buf[i] == byte:
@@ -218,17 +253,11 @@ def _record_line_starts(buf, start, end, done, step, total, base, out, n_out):  
                 done += c
                 pos = stop
                 continue
-        # byte-by-byte to the need-th newline (bounded by one sub-block or 64 lines)
-        found = False
-        while pos < end:
-            c8 = buf[pos]
-            pos += 1
-            if c8 == _NL:
-                done += 1
-                if done == target:
-                    found = True
-                    break
-        if found:
+        # to the need-th newline (within one sub-block, or 64 lines), eight bytes a step (a
+        # byte loop here was ~40 % of the index pass's kernel time)
+        pos, c = _after_nth_newline(buf, pos, end, target - done)
+        done += c
+        if done == target:
             out[n_out] = base + pos
             n_out += 1
     return pos, done, n_out

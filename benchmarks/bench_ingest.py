@@ -29,6 +29,16 @@ from common import WORK, clear_store, median, simulated, worker_peak_rss_mb, wri
 
 
 def pandas_parse(files: list[Path]) -> tuple[float, int]:
+    """pandas' C parser on the files, in a fresh process: a Runner gives its own process the
+    workers' malloc settings (``pipeline.runner.keep_freed_memory``), which are not pandas'."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(_pandas_parse, [str(f) for f in files]).result()
+
+
+def _pandas_parse(files: list[str]) -> tuple[float, int]:
     import pandas as pd
 
     t0 = time.perf_counter()

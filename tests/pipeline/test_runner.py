@@ -119,11 +119,10 @@ def _tick_ms(dask_scheduler=None, dask_worker=None) -> float:
 
 
 def test_local_cluster_housekeeping_is_light_and_the_profiler_on_for_a_report(tmp_path):
-    """The local cluster's workers run with LOCAL_CLUSTER_CONFIG (its event loops, monitors
-    and profiler cost a tenth of a core a worker otherwise); a performance report needs the
-    profiler, so it stays on then; the caller's own config is left as it was."""
-    import dask
-
+    """The local cluster's workers run with LOCAL_CLUSTER_CONFIG (Dask's default event-loop
+    ticks, monitors and profiler took ~3 % of a core a worker on an idle cluster); a
+    performance report needs the profiler, so it stays on then; the caller's own config is
+    left as it was."""
     from pipeline.runner import LOCAL_CLUSTER_CONFIG
 
     before = _housekeeping()
@@ -138,8 +137,6 @@ def test_local_cluster_housekeeping_is_light_and_the_profiler_on_for_a_report(tm
     assert got["distributed.worker.profile.enabled"] is True
     assert report.exists()
     assert _housekeeping() == before
-    assert dask.config.get("distributed.worker.profile.enabled") is before[
-        "distributed.worker.profile.enabled"]
 
 
 def test_a_performance_report_without_bokeh_is_a_clear_error(monkeypatch, tmp_path):

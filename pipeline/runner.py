@@ -66,9 +66,9 @@ LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
 }
 
 
-#: glibc's mallopt() parameters (malloc.h) and the values :func:`keep_freed_memory` gives them:
-#: WORKER_MALLOC's, for this process (an int each: the trim threshold at its largest)
-_MALLOPT = {-8: 1, -4: 0, -1: 2**31 - 1, -2: 256 << 20}  # ARENA_MAX, MMAP_MAX, TRIM, TOP_PAD
+#: glibc's mallopt() parameter (malloc.h) of each of WORKER_MALLOC's environment variables
+_MALLOPT_PARAM = {"MALLOC_ARENA_MAX": -8, "MALLOC_MMAP_MAX_": -4, "MALLOC_TRIM_THRESHOLD_": -1,
+                  "MALLOC_TOP_PAD_": -2}
 
 
 def keep_freed_memory() -> bool:
@@ -83,7 +83,9 @@ def keep_freed_memory() -> bool:
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False
-    return all(mallopt(ctypes.c_int(k), ctypes.c_int(v)) == 1 for k, v in _MALLOPT.items())
+    # mallopt takes an int: the trim threshold at its largest
+    return all(mallopt(ctypes.c_int(_MALLOPT_PARAM[name]), ctypes.c_int(min(int(v), 2**31 - 1))) == 1
+               for name, v in WORKER_MALLOC.items())
 
 
 def worker_pre_spawn_env() -> dict[str, Any]:
@@ -173,7 +175,7 @@ class Runner:
         _quiet_distributed()
         if self.scheduler_file:
             self.client = Client(scheduler_file=self.scheduler_file)
-        elif self.scheduler and self.scheduler != "local":
+        elif not local:
             self.client = Client(self.scheduler)
         else:
             n = self.workers or os.cpu_count() or 1

@@ -67,16 +67,23 @@ class AxisFrame:
     def to_cylindrical(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World points (..., 3) to (theta_rad, z_m, r_m) arrays of shape (...); NaN stays NaN."""
         xyz = np.asarray(xyz, dtype=np.float64)
+        shape = xyz.shape[:-1]
+        theta, z, r = self.rows_to_cylindrical(xyz.reshape(-1, 3), np.zeros(3), finite_only=False)
+        return theta.reshape(shape), z.reshape(shape), r.reshape(shape)
+
+    def rows_to_cylindrical(self, flat: np.ndarray, origin: np.ndarray, *,
+                            finite_only: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(theta_rad, z_m, r_m) of the (n, 3) points ``origin + float64(flat)`` (float32 or
+        float64 rows); with ``finite_only``, of the rows whose x is finite only, in order."""
+        flat = np.ascontiguousarray(flat)
         e1, e2, d = self.basis()
         p = np.asarray(self.point, dtype=np.float64)
-        shape = xyz.shape[:-1]
-        flat = np.ascontiguousarray(xyz.reshape(-1, 3))
         theta = np.empty(flat.shape[0])
         z = np.empty(flat.shape[0])
         r = np.empty(flat.shape[0])
-        axis_components(flat, np.zeros(3), p, e1, e2, d, theta, z, r, False)
-        polar_in_place(theta, r, flat.shape[0])
-        return theta.reshape(shape), z.reshape(shape), r.reshape(shape)
+        n = int(axis_components(flat, origin, p, e1, e2, d, theta, z, r, finite_only))
+        polar_in_place(theta, r, n)
+        return theta[:n], z[:n], r[:n]
 
     def to_world(self, theta: np.ndarray, z: np.ndarray, r: np.ndarray) -> np.ndarray:
         """(theta_rad, z_m, r_m) back to world points (..., 3)."""

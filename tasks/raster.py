@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from tasks._jit import ngjit
-from tasks.frame import AxisFrame, axis_components, polar_in_place
+from tasks.frame import AxisFrame
 
 __all__ = [
     "BandOrder",
@@ -607,22 +607,15 @@ def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray,
         ``frame.to_cylindrical(w[finite])`` of the world points w = ``origin + float64(xyz)``.
     """
     if origin is None:
-        flat = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64).reshape(-1, 3))
+        flat = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
         o = np.zeros(3)
     else:
         arr = np.asarray(xyz)
         if arr.dtype not in (np.float32, np.float64):
             arr = arr.astype(np.float64)
-        flat = np.ascontiguousarray(arr.reshape(-1, 3))
+        flat = arr.reshape(-1, 3)
         o = np.asarray(origin, dtype=np.float64).reshape(3)
-    e1, e2, d = frame.basis()
-    p = np.asarray(frame.point, dtype=np.float64)
-    theta = np.empty(flat.shape[0])
-    z = np.empty(flat.shape[0])
-    r = np.empty(flat.shape[0])
-    n = int(axis_components(flat, o, p, e1, e2, d, theta, z, r, True))
-    polar_in_place(theta, r, n)
-    return theta[:n], z[:n], r[:n]
+    return frame.rows_to_cylindrical(flat, o, finite_only=True)
 
 
 @ngjit

@@ -42,7 +42,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_inline
+from tasks._jit import ngjit, ngjit_ieee, ngjit_inline
 from tasks.profile import Segment
 
 KIND_CODES = {"cylinder": 0, "cone": 1, "torus": 2}
@@ -279,40 +279,106 @@ def _check_table(table: np.ndarray) -> np.ndarray:
     return table
 
 
+# The difference kernel walks the points in *runs*: consecutive points of one segment with finite
+# theta and z (a scan column climbs the wall, so its points stay in a segment for hundreds of
+# rows). Each run goes, as slices, to a loop for its segment's kind with the segment's parameters
+# held in registers and no branch, which LLVM vectorises (IEEE division, ``ngjit_ieee``; a loop
+# from i0 to i1 instead of over whole slices gathered and scattered: a negative index wraps
+# round, so the addresses are not affine, 7.0 against 3.0 ns a point); one loop that
+# looked up every point's segment and kind ran 27.6 ns a point here, the runs ~4 (60 M point
+# furnace, nominal). The arithmetic per point is the same, so the results are bit for bit.
+
+
+@ngjit_inline
+def _ray_difference(th, ri, rho, drho, a, b):  # pragma: no cover - compiled
+    """The normal difference of one point (theta, r) to the surface of radius rho(z) and
+    slope drho there, about the axis through (a, b); NaN where the ray misses."""
+    s, c = sincos(th)
+    q = a * s - b * c
+    disc = rho * rho - q * q
+    sq = np.sqrt(disc)
+    d = (ri - (a * c + b * s + sq)) * sq / (rho * np.sqrt(1.0 + drho * drho))
+    return d if disc > 0.0 else np.nan
+
+
+@ngjit_inline
+def _torus_rho(zi, zc, rc, tube, sign):  # pragma: no cover - compiled
+    lim = tube * _TORUS_CLAMP
+    dz = min(max(zi - zc, -lim), lim)
+    root = np.sqrt(tube * tube - dz * dz)
+    return rc + sign * root, -sign * dz / root
+
+
+@ngjit_inline
+def _segment_difference(th, zi, ri, table, k):  # pragma: no cover - compiled
+    kind = table[k, 0]
+    if kind == 0.0:
+        return _ray_difference(th, ri, table[k, 3], 0.0, table[k, 7], table[k, 8])
+    if kind == 1.0:
+        drho = (table[k, 4] - table[k, 3]) / (table[k, 2] - table[k, 1])
+        rho = table[k, 3] + drho * (zi - table[k, 1])
+        return _ray_difference(th, ri, rho, drho, table[k, 7], table[k, 8])
+    rho, drho = _torus_rho(zi, table[k, 3], table[k, 4], table[k, 5], table[k, 6])
+    return _ray_difference(th, ri, rho, drho, table[k, 7], table[k, 8])
+
+
+@ngjit_ieee
+def _run_cylinder(theta, r, out, rho, a, b):  # pragma: no cover - compiled
+    for i in range(theta.size):
+        out[i] = _ray_difference(theta[i], r[i], rho, 0.0, a, b)
+
+
+@ngjit_ieee
+def _run_cone(theta, z, r, out, z0, rho0, drho, a, b):  # pragma: no cover - compiled
+    for i in range(theta.size):
+        out[i] = _ray_difference(theta[i], r[i], rho0 + drho * (z[i] - z0), drho, a, b)
+
+
+@ngjit_ieee
+def _run_torus(theta, z, r, out, zc, rc, tube, sign, a, b):  # pragma: no cover - compiled
+    for i in range(theta.size):
+        rho, drho = _torus_rho(z[i], zc, rc, tube, sign)
+        out[i] = _ray_difference(theta[i], r[i], rho, drho, a, b)
+
+
+#: runs shorter than this are done point by point (a slice and a call cost more)
+_MIN_RUN = 16
+
+
 @ngjit
 def _offset_profile_difference(theta, z, r, table, out):  # pragma: no cover - compiled
     last = table.shape[0] - 1
-    for i in range(theta.size):
+    n = theta.size
+    i = 0
+    while i < n:
         zi = z[i]
-        th = theta[i]
-        if not (np.isfinite(zi) and np.isfinite(th)):
+        if not (np.isfinite(zi) and np.isfinite(theta[i])):
             out[i] = np.nan
+            i += 1
             continue
         k = 0
         while k < last and zi >= table[k, 2]:
             k += 1
-        row = table[k]
-        kind = row[0]
-        if kind == 0.0:
-            rho = row[3]
-            drho = 0.0
-        elif kind == 1.0:
-            drho = (row[4] - row[3]) / (row[2] - row[1])
-            rho = row[3] + drho * (zi - row[1])
+        # segment k holds z in [lo, hi): the end segments extend past the profile
+        lo = table[k - 1, 2] if k > 0 else -np.inf
+        hi = table[k, 2] if k < last else np.inf
+        j = i + 1
+        while j < n and z[j] >= lo and z[j] < hi and np.isfinite(theta[j]):
+            j += 1
+        if j - i < _MIN_RUN:
+            for m in range(i, j):
+                out[m] = _segment_difference(theta[m], z[m], r[m], table, k)
         else:
-            tube = row[5]
-            lim = tube * _TORUS_CLAMP
-            dz = min(max(zi - row[3], -lim), lim)
-            root = np.sqrt(tube * tube - dz * dz)
-            rho = row[4] + row[6] * root
-            drho = -row[6] * dz / root
-        a = row[7]
-        b = row[8]
-        s, c = sincos(th)
-        q = a * s - b * c
-        disc = rho * rho - q * q
-        if disc > 0.0:
-            sq = np.sqrt(disc)
-            out[i] = (r[i] - (a * c + b * s + sq)) * sq / (rho * np.sqrt(1.0 + drho * drho))
-        else:
-            out[i] = np.nan
+            kind = table[k, 0]
+            a = table[k, 7]
+            b = table[k, 8]
+            if kind == 0.0:
+                _run_cylinder(theta[i:j], r[i:j], out[i:j], table[k, 3], a, b)
+            elif kind == 1.0:
+                drho = (table[k, 4] - table[k, 3]) / (table[k, 2] - table[k, 1])
+                _run_cone(theta[i:j], z[i:j], r[i:j], out[i:j], table[k, 1], table[k, 3], drho,
+                          a, b)
+            else:
+                _run_torus(theta[i:j], z[i:j], r[i:j], out[i:j], table[k, 3], table[k, 4],
+                           table[k, 5], table[k, 6], a, b)
+        i = j

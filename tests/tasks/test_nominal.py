@@ -482,3 +482,31 @@ def test_fused_difference_is_the_base_formula():
     miss = NominalSurface([FittedSegment(Segment("cylinder", 0.0, 1.0, {"radius": 1.0}),
                                          (0.0, 2.0), 0.0, 1, True)])
     assert np.isnan(miss.difference(np.array([0.0]), np.array([0.5]), np.array([1.0])))[0]
+
+
+def test_difference_in_runs_is_the_difference_point_by_point():
+    """Scan columns climb the wall, so the kernel takes runs of points of one segment in a
+    vectorised loop per kind: columns sorted by z (runs of every length around the point-by-point
+    cut-off, broken by NaN and by angles outside [0, 2 pi)) give bit for bit the values of the
+    same points shuffled (runs of a point or two) and the interface's formula."""
+    rng = np.random.default_rng(5)
+    surface = NominalSurface([FittedSegment(s, o, 0.0, 1, True) for s, o in zip(FURNACE, OFFSETS,
+                                                                                  strict=True)])
+    assert {s.type for s in FURNACE} == {"cylinder", "cone", "torus"}
+    columns = []
+    for n in (1, 3, 15, 16, 17, 40, 400, 2000):
+        z = np.sort(rng.uniform(-2.0, 24.0, n))
+        theta = np.full(n, rng.uniform(-1.0, 7.5))
+        theta[rng.random(n) < 0.05] += 2 * np.pi  # the same ray, outside [0, 2 pi)
+        columns.append((theta, z))
+    theta = np.concatenate([c[0] for c in columns])
+    z = np.concatenate([c[1] for c in columns])
+    r = surface.evaluate(theta, z)[0] + rng.normal(0.0, 0.05, z.size)
+    theta[::211] = np.nan
+    z[50::307] = np.nan
+    got = fused_against_base_difference(surface, theta, z, r, atol=1e-14)
+    assert np.isfinite(got).sum() > 0.9 * z.size
+    perm = rng.permutation(z.size)
+    shuffled = np.empty_like(got)
+    shuffled[perm] = surface.difference(theta[perm], z[perm], r[perm])
+    np.testing.assert_array_equal(got.view(np.int64), shuffled.view(np.int64))

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_ieee
 
 __all__ = ["CircleFits", "fit_circles"]
 
@@ -303,13 +303,34 @@ def _kasa(x, y):  # pragma: no cover - compiled
     return mx + ux, my + uy, np.sqrt(r2), True
 
 
+@ngjit_ieee
+def _gauss_newton_terms(x, y, cx, cy, r, jx, jy, res):  # pragma: no cover - compiled
+    """Each point's Jacobian row (jx, jy, -1) and residual about (cx, cy, r); a point at the
+    centre gives zeros (it adds nothing to the sums). No branch and IEEE division: LLVM
+    vectorises it."""
+    for j in range(x.shape[0]):
+        dx = x[j] - cx
+        dy = y[j] - cy
+        dd = np.sqrt(dx * dx + dy * dy)
+        off = dd != 0.0
+        jx[j] = -dx / dd if off else 0.0
+        jy[j] = -dy / dd if off else 0.0
+        res[j] = dd - r if off else 0.0
+
+
 @ngjit
-def _geometric(x, y, cx, cy, r):  # pragma: no cover - compiled
-    """Gauss-Newton geometric circle fit to all of ``x, y``, started from (cx, cy, r)."""
+def _geometric(x, y, cx, cy, r, jx, jy, res):  # pragma: no cover - compiled
+    """Gauss-Newton geometric circle fit to all of ``x, y``, started from (cx, cy, r);
+    ``jx, jy, res`` (at least ``x.size``) are scratch.
+
+    Each iteration takes the points' terms in a vectorised pass, then sums the normal
+    equations in point order (the same sums, bit for bit, as one loop over the points; the
+    order of a sum is never left to the compiler, so every CPU gives the same circle)."""
     n = x.shape[0]
     if n < 3:
         return cx, cy, r, False
     for _ in range(_GN_ITERATIONS):
+        _gauss_newton_terms(x, y, cx, cy, r, jx[:n], jy[:n], res[:n])
         a00 = 0.0
         a01 = 0.0
         a02 = 0.0
@@ -319,22 +340,17 @@ def _geometric(x, y, cx, cy, r):  # pragma: no cover - compiled
         b1 = 0.0
         b2 = 0.0
         for j in range(n):
-            dx = x[j] - cx
-            dy = y[j] - cy
-            dd = np.sqrt(dx * dx + dy * dy)
-            if dd == 0.0:
-                continue
-            jx = -dx / dd
-            jy = -dy / dd
-            res = dd - r
-            a00 += jx * jx
-            a01 += jx * jy
-            a02 -= jx
-            a11 += jy * jy
-            a12 -= jy
-            b0 -= jx * res
-            b1 -= jy * res
-            b2 += res
+            ux = jx[j]
+            uy = jy[j]
+            e = res[j]
+            a00 += ux * ux
+            a01 += ux * uy
+            a02 -= ux
+            a11 += uy * uy
+            a12 -= uy
+            b0 -= ux * e
+            b1 -= uy * e
+            b2 += e
         # the Jacobian's third column is -1, so (J^T J)[2, 2] = n
         dcx, dcy, dr, ok = _solve3(a00, a01, a02, a11, a12, float(n), b0, b1, b2)
         if not ok:
@@ -364,11 +380,12 @@ def _needed_iterations(best, m, iterations):  # pragma: no cover - compiled
 
 
 @ngjit
-def _fit_plane(x, y, sx, sy, ix, iy, plane_id, seed, band, iterations,
+def _fit_plane(x, y, sx, sy, ix, iy, gx, gy, gr, plane_id, seed, band, iterations,
                sample_cap):  # pragma: no cover - compiled
     """RANSAC then refinement of one plane; (cx, cy, r, inliers) in the coordinates of x, y.
 
-    ``sx, sy`` (at least ``min(n, sample_cap)`` entries) and ``ix, iy`` (``n``) are scratch."""
+    ``sx, sy`` (at least ``min(n, sample_cap)`` entries) and ``ix, iy, gx, gy, gr`` (``n``)
+    are scratch."""
     n = x.shape[0]
     if n < 3:
         return np.nan, np.nan, np.nan, 0
@@ -416,7 +433,7 @@ def _fit_plane(x, y, sx, sy, ix, iy, plane_id, seed, band, iterations,
         cx, cy, r = bcx, bcy, br
     count = _select(x, y, cx, cy, r, band, ix, iy)
     for _ in range(_REFINE_ROUNDS):
-        ncx, ncy, nr, ok = _geometric(ix[:count], iy[:count], cx, cy, r)
+        ncx, ncy, nr, ok = _geometric(ix[:count], iy[:count], cx, cy, r, gx, gy, gr)
         if not ok:
             break
         cx, cy, r = ncx, ncy, nr
@@ -586,6 +603,9 @@ def _fit_circles(xy, offsets, plane_ids, seed, band, iterations, sample_cap,
     y = np.empty(largest)
     ix = np.empty(largest)
     iy = np.empty(largest)
+    gx = np.empty(largest)
+    gy = np.empty(largest)
+    gr = np.empty(largest)
     sx = np.empty(min(largest, sample_cap))
     sy = np.empty(min(largest, sample_cap))
     for i in range(nplanes):
@@ -604,8 +624,8 @@ def _fit_circles(xy, offsets, plane_ids, seed, band, iterations, sample_cap,
         for j in range(n):
             x[j] = xy[a + j, 0] - mx
             y[j] = xy[a + j, 1] - my
-        cx, cy, r, count = _fit_plane(x[:n], y[:n], sx, sy, ix, iy, plane_ids[i], seed, band,
-                                      iterations, sample_cap)
+        cx, cy, r, count = _fit_plane(x[:n], y[:n], sx, sy, ix, iy, gx, gy, gr, plane_ids[i],
+                                      seed, band, iterations, sample_cap)
         if count > 0 and window > 0:
             # a deterministic subsample is plenty for 36 sector medians
             step = max(1, n // _SECTOR_POINTS)

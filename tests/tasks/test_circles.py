@@ -286,3 +286,50 @@ def test_sector_of_a_direction_is_the_atan2_sector():
     got = np.array([_sector_of(a, b, _SECTOR_TANS) for a, b in zip(dx, dy, strict=True)])
     want = np.minimum(((np.arctan2(dy, dx) + np.pi) / width).astype(np.int64), _SECTORS - 1)
     assert np.array_equal(got, want)
+
+
+def _point_by_point_geometric(x: np.ndarray, y: np.ndarray, cx: float, cy: float,
+                               r: float) -> tuple[float, float, float, bool]:
+    """Gauss-Newton on the distances to the circle, one point at a time in plain Python (a
+    point at the centre skipped), with the kernel's solver and stopping rule."""
+    n = x.size
+    for _ in range(circles._GN_ITERATIONS):
+        a = [0.0] * 8
+        for j in range(n):
+            dx, dy = float(x[j]) - cx, float(y[j]) - cy
+            dd = math.sqrt(dx * dx + dy * dy)
+            if dd == 0.0:
+                continue
+            jx, jy, res = -dx / dd, -dy / dd, dd - r
+            a[0] += jx * jx
+            a[1] += jx * jy
+            a[2] -= jx
+            a[3] += jy * jy
+            a[4] -= jy
+            a[5] -= jx * res
+            a[6] -= jy * res
+            a[7] += res
+        d = circles._solve3(a[0], a[1], a[2], a[3], a[4], float(n), a[5], a[6], a[7])
+        if not d[3]:
+            return cx, cy, r, False
+        cx, cy, r = cx + d[0], cy + d[1], r + d[2]
+        if abs(d[0]) + abs(d[1]) + abs(d[2]) <= 1e-10 * (abs(r) + 1.0):
+            break
+    return cx, cy, r, r > 0.0
+
+
+def test_geometric_fit_is_the_point_by_point_gauss_newton():
+    """The geometric fit (a vectorised pass for the points' terms, then the sums in point
+    order) gives bit for bit the circle of a plain point-by-point Gauss-Newton, also with a
+    point exactly at the starting centre (it adds nothing)."""
+    rng = np.random.default_rng(3)
+    xy = wall_plane(rng, 3001, 0.4, -0.2, 5.0, junk=0.0, inner=0.0)
+    x = np.ascontiguousarray(xy[:, 0])
+    y = np.ascontiguousarray(xy[:, 1])
+    start = (0.3, -0.1, 4.9)
+    x[17], y[17] = start[0], start[1]
+    scratch = [np.empty(x.size) for _ in range(3)]
+    got = circles._geometric(x, y, *start, *scratch)
+    want = _point_by_point_geometric(x, y, *start)
+    assert got == want
+    assert got[3] and abs(got[2] - 5.0) < 0.01

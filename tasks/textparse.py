@@ -639,6 +639,10 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
     number of values found on the line (ERR_VALUE_COUNT) or the value index (ERR_NOT_FINITE,
     ERR_COLOUR). The plain-decimal fast path of :func:`_parse_token` is written out inline here
     (a separate call measured 35% slower); other tokens go to :func:`_parse_number`.
+
+    The bytes are read as ``buf[np.uint64(i)]``: ``i`` only grows from 0, and an unsigned
+    index spares numba's test for a negative one (which wraps round) at every byte (a 1.1 M
+    line chunk 52 -> 39 ns a line, the same values).
     """
     n = buf.size
     i = 0
@@ -654,13 +658,13 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
             return line, ERR_LINE_COUNT, line, i, 0
         line_start = i
         for k in range(n_values):
-            while i < n and (buf[i] == _SP or buf[i] == _TAB or buf[i] == _CR):
+            while i < n and (buf[np.uint64(i)] == _SP or buf[np.uint64(i)] == _TAB or buf[np.uint64(i)] == _CR):
                 i += 1
-            if i >= n or buf[i] == _NL:
+            if i >= n or buf[np.uint64(i)] == _NL:
                 return line, ERR_VALUE_COUNT, line, line_start, k
             tok = i
             neg = False
-            c = buf[i]
+            c = buf[np.uint64(i)]
             if c == 45:
                 neg = True
                 i += 1
@@ -670,19 +674,19 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
             s0 = i
             stop = min(n, i + _MAX_DIGITS)  # as in _parse_token: no overflow, a 19th digit
             while i < stop:  # ends the fast path
-                c = buf[i]
+                c = buf[np.uint64(i)]
                 if c < 48 or c > 57:
                     break
                 q = q * 10 + (np.int64(c) - 48)
                 i += 1
             nd = i - s0
             f = 0
-            if i < n and buf[i] == 46:
+            if i < n and buf[np.uint64(i)] == 46:
                 i += 1
                 s1 = i
                 stop = min(n, i + _MAX_DIGITS - nd)
                 while i < stop:
-                    c = buf[i]
+                    c = buf[np.uint64(i)]
                     if c < 48 or c > 57:
                         break
                     q = q * 10 + (np.int64(c) - 48)
@@ -690,8 +694,8 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
                 f = i - s1
                 nd += f
             if nd == 0 or (
-                    i < n and not (buf[i] == _SP or buf[i] == _NL or buf[i] == _CR
-                                   or buf[i] == _TAB)):
+                    i < n and not (buf[np.uint64(i)] == _SP or buf[np.uint64(i)] == _NL or buf[np.uint64(i)] == _CR
+                                   or buf[np.uint64(i)] == _TAB)):
                 v, i, code = _parse_number(buf, tok, n)
                 if code != OK:
                     return line, code, line, tok, k
@@ -703,10 +707,10 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
                 v = _scale10(q, -f)
             vals[k] = -v if neg else v
         # the rest of the line must be blank
-        while i < n and (buf[i] == _SP or buf[i] == _TAB or buf[i] == _CR):
+        while i < n and (buf[np.uint64(i)] == _SP or buf[np.uint64(i)] == _TAB or buf[np.uint64(i)] == _CR):
             i += 1
         if i < n:
-            if buf[i] != _NL:
+            if buf[np.uint64(i)] != _NL:
                 return line, ERR_VALUE_COUNT, line, line_start, _count_tokens(buf, line_start)
             i += 1
         x = vals[0]
@@ -755,7 +759,7 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
                 rgb[line, 1] = np.uint8(np.int64(vals[5] + 0.5))
                 rgb[line, 2] = np.uint8(np.int64(vals[6] + 0.5))
     # past the last line: only whitespace may remain
-    while i < n and _is_space(buf[i]):
+    while i < n and _is_space(buf[np.uint64(i)]):
         i += 1
     if i < n:
         return n_lines, ERR_LINE_COUNT, n_lines, i, 0

@@ -285,8 +285,9 @@ def _check_table(table: np.ndarray) -> np.ndarray:
 # held in registers and no branch, which LLVM vectorises (IEEE division, ``ngjit_ieee``; a loop
 # from i0 to i1 instead of over whole slices gathered and scattered: a negative index wraps
 # round, so the addresses are not affine, 7.0 against 3.0 ns a point); one loop that
-# looked up every point's segment and kind ran 27.6 ns a point here, the runs ~4 (60 M point
-# furnace, nominal). The arithmetic per point is the same, so the results are bit for bit.
+# looked up every point's segment and kind ran 21-27 ns a point here, the runs 4.8-6.3 (tiles
+# of the 60 M point furnace, nominal). The arithmetic per point is the same, so the results
+# are the same bits.
 
 
 @ngjit_inline

@@ -32,7 +32,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from tasks._jit import ngjit
+from tasks._jit import ngjit, ngjit_inline
 
 __all__ = [
     "TextParseError",
@@ -629,6 +629,19 @@ def _count_tokens(buf, line_start):  # pragma: no cover - compiled
     return k
 
 
+@ngjit_inline
+def _at(buf, i):  # pragma: no cover - compiled
+    """``buf[i]`` for an ``i`` known not to be negative, read through an unsigned index (numba
+    tests a signed one for a negative value, which wraps round, before every load)."""
+    return buf[np.uint64(i)]
+
+
+@ngjit_inline
+def _is_blank(c):  # pragma: no cover - compiled
+    """Space, tab or CR: what separates the values of a line."""
+    return c == _SP or c == _TAB or c == _CR
+
+
 @ngjit
 def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # pragma: no cover
     """Parse ``n_lines`` point lines of ``n_values`` values each, to world coordinates; with
@@ -640,9 +653,9 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
     ERR_COLOUR). The plain-decimal fast path of :func:`_parse_token` is written out inline here
     (a separate call measured 35% slower); other tokens go to :func:`_parse_number`.
 
-    The bytes are read as ``buf[np.uint64(i)]``: ``i`` only grows from 0, and an unsigned
-    index spares numba's test for a negative one (which wraps round) at every byte (a 1.1 M
-    line chunk 52 -> 39 ns a line, the same values).
+    The bytes are read with :func:`_at`: ``i`` only grows from 0, and an unsigned index spares
+    numba's test for a negative one (which wraps round) at every byte (a 1.1 M line chunk 52 ->
+    39 ns a line, the same values).
     """
     n = buf.size
     i = 0
@@ -658,13 +671,13 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
             return line, ERR_LINE_COUNT, line, i, 0
         line_start = i
         for k in range(n_values):
-            while i < n and (buf[np.uint64(i)] == _SP or buf[np.uint64(i)] == _TAB or buf[np.uint64(i)] == _CR):
+            while i < n and _is_blank(_at(buf, i)):
                 i += 1
-            if i >= n or buf[np.uint64(i)] == _NL:
+            if i >= n or _at(buf, i) == _NL:
                 return line, ERR_VALUE_COUNT, line, line_start, k
             tok = i
             neg = False
-            c = buf[np.uint64(i)]
+            c = _at(buf, i)
             if c == 45:
                 neg = True
                 i += 1
@@ -674,28 +687,26 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
             s0 = i
             stop = min(n, i + _MAX_DIGITS)  # as in _parse_token: no overflow, a 19th digit
             while i < stop:  # ends the fast path
-                c = buf[np.uint64(i)]
+                c = _at(buf, i)
                 if c < 48 or c > 57:
                     break
                 q = q * 10 + (np.int64(c) - 48)
                 i += 1
             nd = i - s0
             f = 0
-            if i < n and buf[np.uint64(i)] == 46:
+            if i < n and _at(buf, i) == 46:
                 i += 1
                 s1 = i
                 stop = min(n, i + _MAX_DIGITS - nd)
                 while i < stop:
-                    c = buf[np.uint64(i)]
+                    c = _at(buf, i)
                     if c < 48 or c > 57:
                         break
                     q = q * 10 + (np.int64(c) - 48)
                     i += 1
                 f = i - s1
                 nd += f
-            if nd == 0 or (
-                    i < n and not (buf[np.uint64(i)] == _SP or buf[np.uint64(i)] == _NL or buf[np.uint64(i)] == _CR
-                                   or buf[np.uint64(i)] == _TAB)):
+            if nd == 0 or (i < n and not (_is_blank(_at(buf, i)) or _at(buf, i) == _NL)):
                 v, i, code = _parse_number(buf, tok, n)
                 if code != OK:
                     return line, code, line, tok, k
@@ -707,10 +718,10 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
                 v = _scale10(q, -f)
             vals[k] = -v if neg else v
         # the rest of the line must be blank
-        while i < n and (buf[np.uint64(i)] == _SP or buf[np.uint64(i)] == _TAB or buf[np.uint64(i)] == _CR):
+        while i < n and _is_blank(_at(buf, i)):
             i += 1
         if i < n:
-            if buf[np.uint64(i)] != _NL:
+            if _at(buf, i) != _NL:
                 return line, ERR_VALUE_COUNT, line, line_start, _count_tokens(buf, line_start)
             i += 1
         x = vals[0]
@@ -759,7 +770,7 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
                 rgb[line, 1] = np.uint8(np.int64(vals[5] + 0.5))
                 rgb[line, 2] = np.uint8(np.int64(vals[6] + 0.5))
     # past the last line: only whitespace may remain
-    while i < n and _is_space(buf[np.uint64(i)]):
+    while i < n and _is_space(_at(buf, i)):
         i += 1
     if i < n:
         return n_lines, ERR_LINE_COUNT, n_lines, i, 0

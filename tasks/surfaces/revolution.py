@@ -193,9 +193,44 @@ def evaluate_offset_profile(
     return radius.reshape(shape), d_theta.reshape(shape), d_z.reshape(shape)
 
 
+@ngjit_inline
+def _segment_of(table, zi):  # pragma: no cover - compiled
+    """The table row of height zi (``segment_index``: the end segments extend past the
+    profile)."""
+    last = table.shape[0] - 1
+    k = 0
+    while k < last and zi >= table[k, 2]:
+        k += 1
+    return k
+
+
+@ngjit_inline
+def _cone_slope(table, k):  # pragma: no cover - compiled
+    return (table[k, 4] - table[k, 3]) / (table[k, 2] - table[k, 1])
+
+
+@ngjit_inline
+def _torus_rho(zi, zc, rc, tube, sign):  # pragma: no cover - compiled
+    lim = tube * _TORUS_CLAMP
+    dz = min(max(zi - zc, -lim), lim)
+    root = np.sqrt(tube * tube - dz * dz)
+    return rc + sign * root, -sign * dz / root
+
+
+@ngjit_inline
+def _segment_rho(table, k, zi):  # pragma: no cover - compiled
+    """rho and d rho / dz of row k's profile about its own axis at height zi."""
+    kind = table[k, 0]
+    if kind == 0.0:
+        return table[k, 3], 0.0
+    if kind == 1.0:
+        drho = _cone_slope(table, k)
+        return table[k, 3] + drho * (zi - table[k, 1]), drho
+    return _torus_rho(zi, table[k, 3], table[k, 4], table[k, 5], table[k, 6])
+
+
 @ngjit
 def _evaluate_offset_profile(theta, z, table, radius, d_theta, d_z):  # pragma: no cover
-    n_seg = table.shape[0]
     for i in range(theta.size):
         zi = z[i]
         th = theta[i]
@@ -204,23 +239,8 @@ def _evaluate_offset_profile(theta, z, table, radius, d_theta, d_z):  # pragma: 
             d_theta[i] = np.nan
             d_z[i] = np.nan
             continue
-        k = 0
-        while k < n_seg - 1 and zi >= table[k, 2]:
-            k += 1
-        kind = table[k, 0]
-        if kind == 0.0:
-            rho = table[k, 3]
-            drho = 0.0
-        elif kind == 1.0:
-            drho = (table[k, 4] - table[k, 3]) / (table[k, 2] - table[k, 1])
-            rho = table[k, 3] + drho * (zi - table[k, 1])
-        else:
-            tube = table[k, 5]
-            lim = tube * _TORUS_CLAMP
-            dz = min(max(zi - table[k, 3], -lim), lim)
-            root = np.sqrt(tube * tube - dz * dz)
-            rho = table[k, 4] + table[k, 6] * root
-            drho = -table[k, 6] * dz / root
+        k = _segment_of(table, zi)
+        rho, drho = _segment_rho(table, k, zi)
         a = table[k, 7]
         b = table[k, 8]
         s, c = sincos(th)
@@ -302,27 +322,6 @@ def _ray_difference(th, ri, rho, drho, a, b):  # pragma: no cover - compiled
     return d if disc > 0.0 else np.nan
 
 
-@ngjit_inline
-def _torus_rho(zi, zc, rc, tube, sign):  # pragma: no cover - compiled
-    lim = tube * _TORUS_CLAMP
-    dz = min(max(zi - zc, -lim), lim)
-    root = np.sqrt(tube * tube - dz * dz)
-    return rc + sign * root, -sign * dz / root
-
-
-@ngjit_inline
-def _segment_difference(th, zi, ri, table, k):  # pragma: no cover - compiled
-    kind = table[k, 0]
-    if kind == 0.0:
-        return _ray_difference(th, ri, table[k, 3], 0.0, table[k, 7], table[k, 8])
-    if kind == 1.0:
-        drho = (table[k, 4] - table[k, 3]) / (table[k, 2] - table[k, 1])
-        rho = table[k, 3] + drho * (zi - table[k, 1])
-        return _ray_difference(th, ri, rho, drho, table[k, 7], table[k, 8])
-    rho, drho = _torus_rho(zi, table[k, 3], table[k, 4], table[k, 5], table[k, 6])
-    return _ray_difference(th, ri, rho, drho, table[k, 7], table[k, 8])
-
-
 @ngjit_ieee
 def _run_cylinder(theta, r, out, rho, a, b):  # pragma: no cover - compiled
     for i in range(theta.size):
@@ -357,9 +356,7 @@ def _offset_profile_difference(theta, z, r, table, out):  # pragma: no cover - c
             out[i] = np.nan
             i += 1
             continue
-        k = 0
-        while k < last and zi >= table[k, 2]:
-            k += 1
+        k = _segment_of(table, zi)
         # segment k holds z in [lo, hi): the end segments extend past the profile
         lo = table[k - 1, 2] if k > 0 else -np.inf
         hi = table[k, 2] if k < last else np.inf
@@ -368,7 +365,8 @@ def _offset_profile_difference(theta, z, r, table, out):  # pragma: no cover - c
             j += 1
         if j - i < _MIN_RUN:
             for m in range(i, j):
-                out[m] = _segment_difference(theta[m], z[m], r[m], table, k)
+                rho, drho = _segment_rho(table, k, z[m])
+                out[m] = _ray_difference(theta[m], r[m], rho, drho, table[k, 7], table[k, 8])
         else:
             kind = table[k, 0]
             a = table[k, 7]
@@ -376,7 +374,7 @@ def _offset_profile_difference(theta, z, r, table, out):  # pragma: no cover - c
             if kind == 0.0:
                 _run_cylinder(theta[i:j], r[i:j], out[i:j], table[k, 3], a, b)
             elif kind == 1.0:
-                drho = (table[k, 4] - table[k, 3]) / (table[k, 2] - table[k, 1])
+                drho = _cone_slope(table, k)
                 _run_cone(theta[i:j], z[i:j], r[i:j], out[i:j], table[k, 1], table[k, 3], drho,
                           a, b)
             else:

@@ -29,15 +29,15 @@ import dataclasses
 import os
 import re
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import IO
 
 import fsspec
 import numpy as np
 from fsspec.implementations.local import LocalFileSystem
 
 from storage.errors import PTXFormatError
+from storage.localread import RangeReader, aligned_buffer
 from tasks.textparse import (
     ERR_LINE_COUNT,
     PointFormatError,
@@ -148,13 +148,42 @@ class PTXScan:
 # --------------------------------------------------------------------------- index
 
 
+#: ``readinto(out, offset)``: fills the uint8 array ``out`` from file offset ``offset`` on and
+#: returns how many bytes it read (fewer only where the file ends)
+ReadInto = Callable[[np.ndarray, int], int]
+
+
+@contextlib.contextmanager
+def _ranges(path: str) -> Iterator[ReadInto]:
+    """Range reads of ``path``: a :class:`~storage.localread.RangeReader` for a local file (the
+    page cache where it holds the bytes, the disk directly past it), else the fsspec file."""
+    fs, local_path = fsspec.core.url_to_fs(path)
+    if isinstance(fs, LocalFileSystem):
+        with RangeReader(local_path) as reader:
+            yield reader.readinto
+        return
+    with fs.open(local_path, "rb") as f:
+        def readinto(out: np.ndarray, offset: int) -> int:
+            f.seek(offset)
+            mv = memoryview(out).cast("B") if out.size else memoryview(b"")
+            n = 0
+            while n < out.size:
+                got = f.readinto(mv[n:])
+                if not got:
+                    break
+                n += got
+            return n
+
+        yield readinto
+
+
 class _Cursor:
     """Reads a file forward in blocks into one reused buffer, counting lines."""
 
-    def __init__(self, f: IO[bytes], block_bytes: int) -> None:
-        self._f = f
-        self.buf = np.empty(block_bytes, dtype=np.uint8)
-        self._mv = memoryview(self.buf)
+    def __init__(self, read: ReadInto, block_bytes: int) -> None:
+        self._read = read
+        # placed for direct reads: blocks of a multiple of 4 KiB start at aligned offsets
+        self.buf = aligned_buffer(block_bytes, 0)
         self.base = 0  # file offset of buf[0]
         self.pos = 0
         self.end = 0
@@ -174,14 +203,8 @@ class _Cursor:
             return False
         self.base += self.end
         self.pos = self.end = 0
-        n = 0
-        size = self.buf.size
-        while n < size:
-            got = self._f.readinto(self._mv[n:])
-            if not got:
-                self.eof = True
-                break
-            n += got
+        n = self._read(self.buf, self.base)
+        self.eof = n < self.buf.size
         self.end = n
         return n > 0
 
@@ -259,8 +282,8 @@ def index_ptx(path: str, chunk_columns: int, *, block_bytes: int = 64 << 20) -> 
         raise ValueError(f"block_bytes must be a positive integer, not {block_bytes!r}")
     path = str(path)
     scans: list[ScanHeader] = []
-    with fsspec.open(path, "rb") as f:
-        cur = _Cursor(f, int(block_bytes))
+    with _ranges(path) as read:
+        cur = _Cursor(read, int(block_bytes))
         while cur.skip_whitespace():
             scans.append(_index_scan(cur, path, len(scans), int(chunk_columns)))
         size = cur.base + cur.end
@@ -445,8 +468,8 @@ def read_chunk(header: ScanHeader, chunk: int) -> ScanChunk:
         ``chunk`` outside the scan.
     """
     header.chunk_columns_range(chunk)  # validates chunk
-    with fsspec.open(header.path, "rb") as f:
-        return _read_chunks(f, header, chunk, chunk + 1)
+    with _ranges(header.path) as read:
+        return _read_chunks(read, header, chunk, chunk + 1)
 
 
 def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
@@ -474,18 +497,18 @@ def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
     window = dataclasses.replace(header, columns=c1 - c0, chunk_columns=c1 - c0,
                                  data_line=header.data_line + c0 * header.rows,
                                  chunk_offsets=(int(start_byte), int(stop_byte)))
-    with fsspec.open(header.path, "rb") as f:
-        out = _read_chunks(f, window, 0, 1, origin)
+    with _ranges(header.path) as read:
+        out = _read_chunks(read, window, 0, 1, origin)
     return ScanChunk(out.xyz, out.intensity, out.rgb, (c0, c1), out.offsets)
 
 
 def read_scan(header: ScanHeader) -> ScanChunk:
     """Read every column of a (small) scan at once; see :func:`read_chunk`."""
-    with fsspec.open(header.path, "rb") as f:
-        return _read_chunks(f, header, 0, header.n_chunks)
+    with _ranges(header.path) as read:
+        return _read_chunks(read, header, 0, header.n_chunks)
 
 
-def _read_chunks(f: IO[bytes], header: ScanHeader, c_from: int, c_to: int,
+def _read_chunks(read: ReadInto, header: ScanHeader, c_from: int, c_to: int,
                  origin: Sequence[float] | None = None) -> ScanChunk:
     start = header.chunk_offsets[c_from]
     stop = header.chunk_offsets[c_to]
@@ -493,17 +516,12 @@ def _read_chunks(f: IO[bytes], header: ScanHeader, c_from: int, c_to: int,
     c1 = header.chunk_columns_range(c_to - 1)[1]
     first_line = header.chunk_first_line(c_from)
     n_lines = (c1 - c0) * header.rows
-    buf = np.empty(stop - start, dtype=np.uint8)
-    f.seek(start)
-    mv = memoryview(buf)
-    n = 0
-    while n < buf.size:
-        got = f.readinto(mv[n:])
-        if not got:
-            raise PTXFormatError(header.path, first_line,
-                                 f"file ends {buf.size - n} bytes early: it changed since it was "
-                                 "indexed")
-        n += got
+    buf = aligned_buffer(stop - start, start)
+    n = read(buf, start)
+    if n < buf.size:
+        raise PTXFormatError(header.path, first_line,
+                             f"file ends {buf.size - n} bytes early: it changed since it was "
+                             "indexed")
     try:
         parsed = parse_point_lines(buf, n_lines, header.n_values, header.matrix_array(),
                                    None if origin is None else np.asarray(origin, np.float64))

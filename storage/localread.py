@@ -1,0 +1,212 @@
+"""Byte ranges of local files: what the page cache holds from it, the rest from the disk past it.
+
+A buffered read of bytes the page cache does not hold makes the kernel take a fresh page of
+cache for every 4 KiB, fill it from the disk and copy it again into the reader's buffer. Where
+fresh pages are dear that is most of the read's cost: on the machine of the benchmarks (a VM
+that hands its free memory back to the host, so every page it takes again is faulted in), PTX
+text that is not cached reads at 0.60 GB/s buffered, at 2.6 GB/s straight from the disk into
+the reader's own (reused) buffer with ``O_DIRECT``, and at 7.1 GB/s from the cache (64 MiB
+ranges of a 1.3 GB file, one process). A 446 M point job's 16 GB of PTX do not fit the cache
+beside its store, so most of them come from the disk on every run.
+
+:class:`RangeReader` therefore reads a range in runs of pages that are all cached or all not,
+at most :data:`DIRECT_BLOCK` bytes each, found with ``mincore`` (which only looks: a
+non-blocking read that misses, ``RWF_NOWAIT``, starts the kernel's read-ahead of the pages it
+missed and measured 1.5-1.7 GB/s on the same reads): a cached run is copied from the cache, a
+run that is not is read with ``O_DIRECT`` in whole aligned blocks into the caller's buffer (no
+second copy, no page of cache). A direct read needs the buffer's address congruent to the file
+offset modulo :data:`ALIGN`, with ``ALIGN`` bytes of slack on both sides; :func:`aligned_buffer`
+makes such buffers. Where any of this is missing (not Linux, a file system without
+``O_DIRECT``, a buffer not placed for it) the range is read buffered, as any file is, with the
+kernel's read-ahead: the bytes are the same in every case.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import mmap
+import os
+import sys
+
+import numpy as np
+
+__all__ = ["ALIGN", "DIRECT_BLOCK", "RangeReader", "aligned_buffer"]
+
+#: alignment of direct reads (offset, length and buffer address), bytes
+ALIGN = 4096
+#: bytes read at most in one run of cached or uncached pages
+DIRECT_BLOCK = 8 << 20
+
+_O_DIRECT = getattr(os, "O_DIRECT", None)
+#: errors that mean "not supported here" (the read goes on buffered)
+_UNSUPPORTED = {errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS}
+_PAGE = mmap.PAGESIZE
+
+
+def _libc() -> ctypes.CDLL | None:
+    if not sys.platform.startswith("linux") or _O_DIRECT is None:
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.mmap.restype = ctypes.c_void_p
+        libc.mmap.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int,
+                              ctypes.c_int, ctypes.c_long)
+        libc.munmap.argtypes = (ctypes.c_void_p, ctypes.c_size_t)
+        libc.mincore.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p)
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+_LIBC = _libc()
+_MAP_FAILED = ctypes.c_void_p(-1).value
+
+
+def aligned_buffer(n: int, offset: int) -> np.ndarray:
+    """``n`` bytes (uint8, uninitialised) placed so that file offset ``offset`` can be read
+    into them directly: their address is congruent to ``offset`` modulo :data:`ALIGN`, with at
+    least ``ALIGN`` bytes of the same allocation before and after them."""
+    raw = np.empty(int(n) + 3 * ALIGN, dtype=np.uint8)
+    pad = ALIGN + (int(offset) - raw.ctypes.data) % ALIGN
+    return raw[pad:pad + int(n)]
+
+
+def _slack(out: np.ndarray, offset: int) -> bool:
+    """Whether direct reads of ``offset`` can land in ``out`` (see :func:`aligned_buffer`)."""
+    base = out.base
+    if not (isinstance(base, np.ndarray) and base.dtype == np.uint8 and base.ndim == 1
+            and base.flags.c_contiguous and out.flags.c_contiguous):
+        return False
+    head = out.ctypes.data - base.ctypes.data
+    tail = base.size - head - out.size
+    return head >= ALIGN and tail >= ALIGN and (out.ctypes.data - offset) % ALIGN == 0
+
+
+class RangeReader:
+    """Reads byte ranges of one local file (see the module docstring); a context manager."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self._f = open(path, "rb", buffering=0)  # noqa: SIM115 - closed by close()
+        self._fd = self._f.fileno()
+        self._dfd: int | None = None
+        self._direct = False
+        if _LIBC is not None:
+            # the cached runs are copied as they are: no read-ahead into the runs past them
+            # (those are read directly)
+            os.posix_fadvise(self._fd, 0, 0, os.POSIX_FADV_RANDOM)
+            self._direct = True
+        #: bytes copied from the page cache, read from the disk directly, read buffered
+        self.cached = self.direct = self.buffered = 0
+
+    def close(self) -> None:
+        if self._dfd is not None:
+            os.close(self._dfd)
+            self._dfd = None
+        self._f.close()
+
+    def _no_direct(self) -> None:
+        """Read buffered from here on, with the kernel's read-ahead."""
+        if self._direct:
+            self._direct = False
+            os.posix_fadvise(self._fd, 0, 0, os.POSIX_FADV_NORMAL)
+
+    def __enter__(self) -> RangeReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def readinto(self, out: np.ndarray, offset: int) -> int:
+        """Fill ``out`` (1-D uint8) with the bytes from ``offset`` on; returns how many were read
+        (fewer than ``out.size`` only where the file ends)."""
+        n = out.size
+        if n == 0:
+            return 0
+        mv = memoryview(out).cast("B")
+        if not (self._direct and _slack(out, offset)):
+            return self._buffered(mv, 0, n, offset)
+        got = 0
+        while got < n:
+            pos = offset + got
+            stop = min(offset + n, pos + DIRECT_BLOCK)
+            cached, stop = self._run(pos, stop)
+            if cached is None:  # no residency here: the rest as any file is read
+                return got + self._buffered(mv, got, n, offset)
+            if cached:
+                k = self._buffered(mv, got, stop - offset, offset)
+                self.buffered -= k
+                self.cached += k
+            else:
+                k = self._from_disk(out, got, stop, offset)
+                if k is None:
+                    return got + self._buffered(mv, got, n, offset)
+            if k == 0:  # the end of the file
+                return got
+            got += k
+        return got
+
+    # ------------------------------------------------------------------ the parts
+    def _run(self, pos: int, stop: int) -> tuple[bool | None, int]:
+        """Whether the page of byte ``pos`` is cached, and where the run of pages like it ends
+        (at most ``stop``); (None, stop) where ``mincore`` cannot tell."""
+        assert _LIBC is not None
+        p0 = pos - pos % _PAGE
+        length = stop - p0
+        addr = _LIBC.mmap(None, length, mmap.PROT_READ, mmap.MAP_SHARED, self._fd, p0)
+        if addr is None or addr == _MAP_FAILED:
+            self._no_direct()
+            return None, stop
+        try:
+            vec = np.zeros(-(-length // _PAGE), dtype=np.uint8)
+            if _LIBC.mincore(addr, length, vec.ctypes.data) != 0:
+                self._no_direct()
+                return None, stop
+        finally:
+            _LIBC.munmap(addr, length)
+        resident = vec & 1
+        change = np.flatnonzero(resident != resident[0])
+        if change.size:
+            stop = min(stop, p0 + int(change[0]) * _PAGE)
+        return bool(resident[0]), stop
+
+    def _from_disk(self, out: np.ndarray, got: int, stop: int, offset: int) -> int | None:
+        """Bytes ``[offset + got, stop)`` of the range read past the cache, in whole aligned
+        blocks into ``out``'s allocation (its slack takes what lies outside the range): how
+        many of them came (0: the end of the file), or None where direct reads fail."""
+        if self._dfd is None:
+            try:
+                self._dfd = os.open(self.path, os.O_RDONLY | _O_DIRECT)  # type: ignore[operator]
+            except OSError as e:
+                if e.errno not in _UNSUPPORTED:
+                    raise
+                self._no_direct()
+                return None
+        pos = offset + got
+        a0 = pos - pos % ALIGN
+        a1 = -(-stop // ALIGN) * ALIGN
+        head = out.ctypes.data - out.base.ctypes.data
+        block = memoryview(out.base).cast("B")[head + a0 - offset:head + a1 - offset]
+        try:
+            k = os.preadv(self._dfd, [block], a0)
+        except OSError as e:
+            if e.errno not in _UNSUPPORTED:
+                raise
+            self._no_direct()
+            return None
+        new = max(0, min(a0 + k, stop) - pos)
+        self.direct += new
+        return new
+
+    def _buffered(self, mv: memoryview, got: int, stop: int, offset: int) -> int:
+        """Bytes ``[got, stop)`` of the range through the page cache, as any file is read."""
+        start = got
+        self._f.seek(offset + got)
+        while got < stop:
+            k = self._f.readinto(mv[got:stop])
+            if not k:
+                break
+            got += k
+        self.buffered += got - start
+        return got - start

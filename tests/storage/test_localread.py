@@ -1,0 +1,172 @@
+"""Range reads of local files: the page cache where it holds the bytes, O_DIRECT past it."""
+
+from __future__ import annotations
+
+import errno
+import os
+
+import fsspec
+import numpy as np
+import pytest
+
+import storage.localread as lr
+from storage.localread import ALIGN, RangeReader, aligned_buffer
+from storage.ptx import index_ptx, read_chunk, write_ptx
+from tests.storage.test_ptx import _random_scan
+
+SIZE = 3 * lr.DIRECT_BLOCK + 12_345
+
+
+def _direct_works(path: str) -> bool:
+    if lr._LIBC is None:
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_DIRECT)
+    except OSError:
+        return False
+    os.close(fd)
+    return True
+
+
+def _uncache(path: str) -> None:
+    """Write back and drop the file's pages from the page cache."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
+
+
+@pytest.fixture
+def data_file(tmp_path):
+    data = np.random.default_rng(7).integers(0, 256, SIZE, dtype=np.uint8).tobytes()
+    path = tmp_path / "data.bin"
+    path.write_bytes(data)
+    return str(path), data
+
+
+# ranges: unaligned starts and ends, one inside a page, across the end of the file, at it
+RANGES = [(0, SIZE), (1, 4095), (4095, 2), (12_345, 2 * lr.DIRECT_BLOCK + 7),
+          (lr.DIRECT_BLOCK - 100, 300), (SIZE - 5000, 9000), (SIZE, 10), (SIZE - 1, 1), (0, 0)]
+
+
+def test_aligned_buffer_is_placed_for_direct_reads():
+    for offset in (0, 1, 4095, 4096, 12_345, 10**9 + 3):
+        b = aligned_buffer(10_000, offset)
+        assert b.size == 10_000 and b.dtype == np.uint8
+        assert (b.ctypes.data - offset) % ALIGN == 0
+        assert lr._slack(b, offset)
+        assert not lr._slack(b, offset + 1)
+    b = aligned_buffer(10_000, 0)
+    assert lr._slack(b[4096:], 4096)  # a view of it is placed for its own offset
+    raw = b.base
+    i = ALIGN + (-raw.ctypes.data) % ALIGN  # placed for offset 0
+    assert lr._slack(raw[i:raw.size - ALIGN], 0)
+    assert not lr._slack(raw[i:raw.size - ALIGN + 1], 0)  # too little room after it
+    assert not lr._slack(raw[i - ALIGN:raw.size - ALIGN], 0)  # none before it
+    assert not lr._slack(np.empty(10_000, np.uint8), 0)  # an array of its own: no room around it
+
+
+def test_ranges_are_the_files_bytes_with_part_of_it_cached(data_file):
+    path, data = data_file
+    _uncache(path)
+    # cache a few pieces (a plain buffered read of them), leave the rest on the disk
+    with open(path, "rb", buffering=0) as f:
+        os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_RANDOM)
+        for a in (0, lr.DIRECT_BLOCK + 3 * ALIGN, 2 * lr.DIRECT_BLOCK + 100):
+            f.seek(a)
+            f.read(5 * ALIGN)
+    with RangeReader(path) as r:
+        for offset, n in RANGES:
+            out = aligned_buffer(n, offset)
+            got = r.readinto(out, offset)
+            want = data[offset:offset + n]
+            assert got == len(want), (offset, n)
+            assert out[:got].tobytes() == want, (offset, n)
+        if _direct_works(path):
+            assert r.direct > 0 and r.cached > 0, (r.direct, r.cached)
+            assert r.buffered == 0
+        else:
+            assert r.buffered > 0
+
+
+def test_a_direct_read_leaves_the_page_cache_as_it_was(data_file):
+    path, data = data_file
+    if not _direct_works(path):
+        pytest.skip("no O_DIRECT on this file system")
+    _uncache(path)
+    with RangeReader(path) as r:
+        out = aligned_buffer(SIZE, 0)
+        assert r.readinto(out, 0) == SIZE
+        assert out.tobytes() == data
+        assert r.direct == SIZE and r.cached == 0
+        # nothing was cached by the read: a second read goes to the disk again
+        again = aligned_buffer(SIZE - 1, 1)
+        assert r.readinto(again, 1) == SIZE - 1
+        assert r.direct == 2 * SIZE - 1
+
+
+def test_buffers_not_placed_for_direct_reads_are_read_buffered(data_file):
+    path, data = data_file
+    _uncache(path)
+    with RangeReader(path) as r:
+        out = aligned_buffer(70_000, 0)[1:]  # placed for offset 1, read from 0
+        assert r.readinto(out, 0) == out.size
+        assert out.tobytes() == data[:out.size]
+        assert r.direct == 0 and r.buffered + r.cached == out.size
+
+
+@pytest.mark.parametrize("how", ["no O_DIRECT", "no mincore", "direct read refused"])
+def test_the_same_bytes_where_direct_reads_are_not_supported(data_file, monkeypatch, how):
+    path, data = data_file
+    _uncache(path)
+    if how == "no mincore":
+        monkeypatch.setattr(lr, "_LIBC", None)
+    elif how == "no O_DIRECT":
+        real_open = os.open
+
+        def refusing_open(p, flags, *a, **k):
+            if flags & getattr(os, "O_DIRECT", 0):
+                raise OSError(errno.EINVAL, "Invalid argument")
+            return real_open(p, flags, *a, **k)
+
+        monkeypatch.setattr(lr.os, "open", refusing_open)
+    else:
+        real_preadv = os.preadv
+
+        def refusing_preadv(fd, buffers, offset, *a):
+            raise OSError(errno.EINVAL, "Invalid argument")
+
+        monkeypatch.setattr(lr.os, "preadv", refusing_preadv)
+        del real_preadv
+    with RangeReader(path) as r:
+        for offset, n in RANGES:
+            out = aligned_buffer(n, offset)
+            got = r.readinto(out, offset)
+            assert out[:got].tobytes() == data[offset:offset + n], (how, offset, n)
+        assert r.direct == 0
+        assert r.buffered > 0
+
+
+def test_ptx_reads_are_the_same_from_a_local_file_and_from_fsspec(tmp_path):
+    """The index and the chunks of an uncached local PTX file (read directly) equal those of
+    the same bytes on fsspec's memory file system (read through its file object)."""
+    local = str(tmp_path / "scan.ptx")
+    rng = np.random.default_rng(5)
+    write_ptx(local, [_random_scan(rng, 300, 700, False), _random_scan(rng, 50, 300, True)])
+    mem_url = "memory://scans/copy.ptx"
+    with fsspec.open(mem_url, "wb") as f, open(local, "rb") as g:
+        f.write(g.read())
+    _uncache(local)
+    a = index_ptx(local, 7, block_bytes=1 << 16)
+    b = index_ptx(mem_url, 7, block_bytes=1 << 16)
+    assert len(a) == 2 and [h.chunk_offsets for h in a] == [h.chunk_offsets for h in b]
+    _uncache(local)
+    for ha, hb in zip(a, b, strict=True):
+        for c in range(ha.n_chunks):
+            x, y = read_chunk(ha, c), read_chunk(hb, c)
+            np.testing.assert_array_equal(x.xyz, y.xyz)
+            np.testing.assert_array_equal(x.intensity, y.intensity)
+            if x.rgb is not None:
+                np.testing.assert_array_equal(x.rgb, y.rgb)

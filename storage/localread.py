@@ -28,10 +28,12 @@ import errno
 import mmap
 import os
 import sys
+import threading
+from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["ALIGN", "DIRECT_BLOCK", "RangeReader", "aligned_buffer"]
+__all__ = ["ALIGN", "DIRECT_BLOCK", "PendingRead", "RangeReader", "aligned_buffer"]
 
 #: alignment of direct reads (offset, length and buffer address), bytes
 ALIGN = 4096
@@ -91,6 +93,7 @@ class RangeReader:
         self._f = open(path, "rb", buffering=0)  # noqa: SIM115 - closed by close()
         self._fd = self._f.fileno()
         self._dfd: int | None = None
+        self._pending: PendingRead | None = None
         self._direct = False
         if _LIBC is not None:
             # the cached runs are copied as they are: no read-ahead into the runs past them
@@ -101,6 +104,10 @@ class RangeReader:
         self.cached = self.direct = self.buffered = 0
 
     def close(self) -> None:
+        """Stop the read in progress (if any) and close the file."""
+        if self._pending is not None:
+            self._pending.stop()
+            self._pending = None
         if self._dfd is not None:
             os.close(self._dfd)
             self._dfd = None
@@ -118,22 +125,32 @@ class RangeReader:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def readinto(self, out: np.ndarray, offset: int) -> int:
+    def start(self, out: np.ndarray, offset: int) -> PendingRead:
+        """:meth:`readinto` in a thread of its own: the caller goes on with the bytes that have
+        come (:meth:`PendingRead.wait`) while the rest are read. One read at a time."""
+        if self._pending is not None:
+            self._pending.stop()
+        self._pending = PendingRead(self, out, offset)
+        return self._pending
+
+    def readinto(self, out: np.ndarray, offset: int,
+                 progress: Callable[[int], bool] | None = None) -> int:
         """Fill ``out`` (1-D uint8) with the bytes from ``offset`` on; returns how many were read
-        (fewer than ``out.size`` only where the file ends)."""
+        (fewer than ``out.size`` only where the file ends). ``progress(got)`` is called as the
+        bytes come, in order; it returns False to stop the read there."""
         n = out.size
         if n == 0:
             return 0
         mv = memoryview(out).cast("B")
         if not (self._direct and _slack(out, offset)):
-            return self._buffered(mv, 0, n, offset)
+            return self._buffered(mv, 0, n, offset, progress)
         got = 0
         while got < n:
             pos = offset + got
             stop = min(offset + n, pos + DIRECT_BLOCK)
             cached, stop = self._run(pos, stop)
             if cached is None:  # no residency here: the rest as any file is read
-                return got + self._buffered(mv, got, n, offset)
+                return got + self._buffered(mv, got, n, offset, progress)
             if cached:
                 k = self._buffered(mv, got, stop - offset, offset)
                 self.buffered -= k
@@ -141,10 +158,12 @@ class RangeReader:
             else:
                 k = self._from_disk(out, got, stop, offset)
                 if k is None:
-                    return got + self._buffered(mv, got, n, offset)
+                    return got + self._buffered(mv, got, n, offset, progress)
             if k == 0:  # the end of the file
                 return got
             got += k
+            if progress is not None and not progress(got):
+                return got
         return got
 
     # ------------------------------------------------------------------ the parts
@@ -199,14 +218,67 @@ class RangeReader:
         self.direct += new
         return new
 
-    def _buffered(self, mv: memoryview, got: int, stop: int, offset: int) -> int:
-        """Bytes ``[got, stop)`` of the range through the page cache, as any file is read."""
+    def _buffered(self, mv: memoryview, got: int, stop: int, offset: int,
+                  progress: Callable[[int], bool] | None = None) -> int:
+        """Bytes ``[got, stop)`` of the range through the page cache, as any file is read (in
+        pieces of :data:`DIRECT_BLOCK` where ``progress`` is told)."""
         start = got
         self._f.seek(offset + got)
         while got < stop:
-            k = self._f.readinto(mv[got:stop])
+            end = stop if progress is None else min(stop, got + DIRECT_BLOCK)
+            k = self._f.readinto(mv[got:end])
             if not k:
                 break
             got += k
+            if progress is not None and not progress(got):
+                break
         self.buffered += got - start
         return got - start
+
+
+class PendingRead:
+    """A :meth:`RangeReader.readinto` running in a thread (:meth:`RangeReader.start`)."""
+
+    def __init__(self, reader: RangeReader, out: np.ndarray, offset: int) -> None:
+        self._cond = threading.Condition()
+        self._got = 0
+        self._done = False
+        self._stop = False
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(reader, out, offset),
+                                        name="range-read", daemon=True)
+        self._thread.start()
+
+    def _run(self, reader: RangeReader, out: np.ndarray, offset: int) -> None:
+        got = None
+        try:
+            got = reader.readinto(out, offset, self._progress)
+        except BaseException as e:  # raised in the waiting thread
+            self._error = e
+        finally:
+            with self._cond:
+                if got is not None:
+                    self._got = got
+                self._done = True
+                self._cond.notify_all()
+
+    def _progress(self, got: int) -> bool:
+        with self._cond:
+            self._got = got
+            self._cond.notify_all()
+            return not self._stop
+
+    def wait(self, n: int) -> int:
+        """Wait until the first ``n`` bytes have come (or the read has ended); how many have."""
+        with self._cond:
+            while self._got < n and not self._done:
+                self._cond.wait()
+            if self._error is not None:
+                raise self._error
+            return self._got
+
+    def stop(self) -> None:
+        """Stop the read after its current block and wait for the thread."""
+        with self._cond:
+            self._stop = True
+        self._thread.join()

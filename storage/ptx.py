@@ -7,7 +7,7 @@ point line is ``x y z intensity`` or ``x y z intensity r g b`` in the scanner fr
 row vector ``[x y z 1] . M`` in float64. ``0 0 0 ...`` is a missing return: it keeps its grid
 cell with NaN coordinates and intensity.
 
-:func:`index_ptx` makes one pass over the bytes in blocks read into one reused buffer (memory
+:func:`index_ptx` makes one pass over the bytes in blocks read into two reused buffers (memory
 does not grow with the file), parses and checks every header and records where each chunk of
 ``chunk_columns`` columns starts, so :func:`read_chunk` can later seek and parse exactly one
 chunk (memory proportional to the chunk). :func:`write_ptx` formats with a numba kernel into a
@@ -29,8 +29,9 @@ import dataclasses
 import os
 import re
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import fsspec
 import numpy as np
@@ -42,6 +43,7 @@ from tasks.textparse import (
     ERR_LINE_COUNT,
     PointFormatError,
     TextParseError,
+    empty_points,
     find_byte,
     format_point_lines,
     parse_floats,
@@ -148,42 +150,59 @@ class PTXScan:
 # --------------------------------------------------------------------------- index
 
 
-#: ``readinto(out, offset)``: fills the uint8 array ``out`` from file offset ``offset`` on and
-#: returns how many bytes it read (fewer only where the file ends)
-ReadInto = Callable[[np.ndarray, int], int]
+class _Done:
+    """A read that is complete (fsspec's files are read at once)."""
+
+    def __init__(self, got: int) -> None:
+        self.got = got
+
+    def wait(self, n: int) -> int:
+        return self.got
+
+    def stop(self) -> None:
+        pass
+
+
+class _FsspecRanges:
+    def __init__(self, f: Any) -> None:
+        self._f = f
+
+    def start(self, out: np.ndarray, offset: int) -> _Done:
+        self._f.seek(offset)
+        mv = memoryview(out).cast("B") if out.size else memoryview(b"")
+        n = 0
+        while n < out.size:
+            got = self._f.readinto(mv[n:])
+            if not got:
+                break
+            n += got
+        return _Done(n)
 
 
 @contextlib.contextmanager
-def _ranges(path: str) -> Iterator[ReadInto]:
-    """Range reads of ``path``: a :class:`~storage.localread.RangeReader` for a local file (the
-    page cache where it holds the bytes, the disk directly past it), else the fsspec file."""
+def _ranges(path: str) -> Iterator[Any]:
+    """Range reads of ``path``, ``start(out, offset)`` -> a read to ``wait(n)`` for: a
+    :class:`~storage.localread.RangeReader` for a local file (the page cache where it holds the
+    bytes, the disk directly past it, in a thread beside the parse), else the fsspec file."""
     fs, local_path = fsspec.core.url_to_fs(path)
     if isinstance(fs, LocalFileSystem):
         with RangeReader(local_path) as reader:
-            yield reader.readinto
+            yield reader
         return
     with fs.open(local_path, "rb") as f:
-        def readinto(out: np.ndarray, offset: int) -> int:
-            f.seek(offset)
-            mv = memoryview(out).cast("B") if out.size else memoryview(b"")
-            n = 0
-            while n < out.size:
-                got = f.readinto(mv[n:])
-                if not got:
-                    break
-                n += got
-            return n
-
-        yield readinto
+        yield _FsspecRanges(f)
 
 
 class _Cursor:
-    """Reads a file forward in blocks into one reused buffer, counting lines."""
+    """Reads a file forward in blocks, the next one while this one is used, counting lines."""
 
-    def __init__(self, read: ReadInto, block_bytes: int) -> None:
-        self._read = read
-        # placed for direct reads: blocks of a multiple of 4 KiB start at aligned offsets
-        self.buf = aligned_buffer(block_bytes, 0)
+    def __init__(self, ranges: Any, block_bytes: int) -> None:
+        self._ranges = ranges
+        # two buffers: the next block is read into one while the other is indexed; placed for
+        # direct reads (blocks of a multiple of 4 KiB start at aligned offsets)
+        self._bufs = (aligned_buffer(block_bytes, 0), aligned_buffer(block_bytes, 0))
+        self._next: tuple[Any, int] | None = None  # the read of the next block, its buffer
+        self.buf = self._bufs[0]
         self.base = 0  # file offset of buf[0]
         self.pos = 0
         self.end = 0
@@ -203,9 +222,16 @@ class _Cursor:
             return False
         self.base += self.end
         self.pos = self.end = 0
-        n = self._read(self.buf, self.base)
-        self.eof = n < self.buf.size
+        size = self.buf.size
+        if self._next is None:  # the first block
+            self._next = (self._ranges.start(self._bufs[0], self.base), 0)
+        pending, which = self._next
+        n = pending.wait(size)
+        self.buf = self._bufs[which]
+        self.eof = n < size
         self.end = n
+        self._next = None if self.eof else \
+            (self._ranges.start(self._bufs[1 - which], self.base + size), 1 - which)
         return n > 0
 
     def consumed_to(self, pos: int) -> None:
@@ -247,12 +273,13 @@ class _Cursor:
         return False
 
 
-def index_ptx(path: str, chunk_columns: int, *, block_bytes: int = 64 << 20) -> list[ScanHeader]:
+def index_ptx(path: str, chunk_columns: int, *, block_bytes: int = 32 << 20) -> list[ScanHeader]:
     """Index a PTX file: parse every scan's header and find its column chunks.
 
-    One pass over the bytes, read in blocks of ``block_bytes`` into one reused buffer, so memory
-    does not depend on the file size. Token errors inside point lines are left for
-    :func:`read_chunk`; the first point line of each scan is only split to count its values.
+    One pass over the bytes, read in blocks of ``block_bytes`` into two reused buffers (the next
+    block is read while one is indexed), so memory does not depend on the file size. Token
+    errors inside point lines are left for :func:`read_chunk`; the first point line of each
+    scan is only split to count its values.
 
     Parameters
     ----------
@@ -282,8 +309,8 @@ def index_ptx(path: str, chunk_columns: int, *, block_bytes: int = 64 << 20) -> 
         raise ValueError(f"block_bytes must be a positive integer, not {block_bytes!r}")
     path = str(path)
     scans: list[ScanHeader] = []
-    with _ranges(path) as read:
-        cur = _Cursor(read, int(block_bytes))
+    with _ranges(path) as ranges:
+        cur = _Cursor(ranges, int(block_bytes))
         while cur.skip_whitespace():
             scans.append(_index_scan(cur, path, len(scans), int(chunk_columns)))
         size = cur.base + cur.end
@@ -468,24 +495,28 @@ def read_chunk(header: ScanHeader, chunk: int) -> ScanChunk:
         ``chunk`` outside the scan.
     """
     header.chunk_columns_range(chunk)  # validates chunk
-    with _ranges(header.path) as read:
-        return _read_chunks(read, header, chunk, chunk + 1)
+    with _ranges(header.path) as ranges:
+        return _read_chunks(ranges, header, chunk, chunk + 1)
 
 
 def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
-                 stop_byte: int, origin: Sequence[float] | None = None) -> ScanChunk:
+                 stop_byte: int, origin: Sequence[float] | None = None, *,
+                 column_offsets: Sequence[int] | None = None) -> ScanChunk:
     """Read and parse columns ``[c0, c1)`` of a scan, given their byte range.
 
     For a read that does not follow the header's chunks (a chunk with halo columns of its
     neighbours, say): ``start_byte`` and ``stop_byte`` are the offsets of columns ``c0`` and
-    ``c1`` from an index of one column per chunk (``index_ptx(path, 1)``).
+    ``c1`` from an index of one column per chunk (``index_ptx(path, 1)``). With
+    ``column_offsets`` (that index's offsets of columns ``c0`` to ``c1``, both included), the
+    columns are parsed in pieces of about :data:`PARSE_PIECE_BYTES` while the bytes after them
+    are read.
 
     Raises
     ------
     PTXFormatError
         As :func:`read_chunk`.
     ValueError
-        An empty or out-of-range column range.
+        An empty or out-of-range column range, or column offsets that do not fit it.
 
     With ``origin``, the points also come as float32 offsets from it (``ScanChunk.offsets``,
     as the store keeps them) and ``xyz`` is what those offsets make again.
@@ -493,43 +524,80 @@ def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
     if not 0 <= c0 < c1 <= header.columns:
         raise ValueError(f"columns [{c0}, {c1}) are not inside the {header.columns} columns of "
                          f"{header.path}")
-    # the same scan seen as one chunk of exactly these columns
-    window = dataclasses.replace(header, columns=c1 - c0, chunk_columns=c1 - c0,
+    if column_offsets is None:
+        offsets: tuple[int, ...] = (int(start_byte), int(stop_byte))
+    else:
+        offsets = tuple(int(o) for o in column_offsets)
+        if len(offsets) != c1 - c0 + 1 or offsets[0] != start_byte or offsets[-1] != stop_byte \
+                or any(b < a for a, b in zip(offsets, offsets[1:], strict=False)):
+            raise ValueError(f"{len(offsets)} column offsets do not fit columns [{c0}, {c1}) "
+                             f"at bytes [{start_byte}, {stop_byte}) of {header.path}")
+    # the same scan seen as exactly these columns: one chunk, or one chunk a column
+    per = c1 - c0 if column_offsets is None else 1
+    window = dataclasses.replace(header, columns=c1 - c0, chunk_columns=per,
                                  data_line=header.data_line + c0 * header.rows,
-                                 chunk_offsets=(int(start_byte), int(stop_byte)))
-    with _ranges(header.path) as read:
-        out = _read_chunks(read, window, 0, 1, origin)
+                                 chunk_offsets=offsets)
+    with _ranges(header.path) as ranges:
+        out = _read_chunks(ranges, window, 0, window.n_chunks, origin)
     return ScanChunk(out.xyz, out.intensity, out.rgb, (c0, c1), out.offsets)
 
 
 def read_scan(header: ScanHeader) -> ScanChunk:
     """Read every column of a (small) scan at once; see :func:`read_chunk`."""
-    with _ranges(header.path) as read:
-        return _read_chunks(read, header, 0, header.n_chunks)
+    with _ranges(header.path) as ranges:
+        return _read_chunks(ranges, header, 0, header.n_chunks)
 
 
-def _read_chunks(read: ReadInto, header: ScanHeader, c_from: int, c_to: int,
+#: bytes of whole chunks parsed at once while the bytes after them are read
+PARSE_PIECE_BYTES = 4 << 20
+
+
+def _pieces(header: ScanHeader, c_from: int, c_to: int) -> list[tuple[int, int]]:
+    """Chunks ``[c_from, c_to)`` in runs ``(first, end)`` of about :data:`PARSE_PIECE_BYTES`."""
+    offsets = header.chunk_offsets
+    runs, first = [], c_from
+    for c in range(c_from + 1, c_to + 1):
+        if c == c_to or offsets[c] - offsets[first] >= PARSE_PIECE_BYTES:
+            runs.append((first, c))
+            first = c
+    return runs
+
+
+def _read_chunks(ranges: Any, header: ScanHeader, c_from: int, c_to: int,
                  origin: Sequence[float] | None = None) -> ScanChunk:
+    """Chunks ``[c_from, c_to)``, read in a thread while the chunks that have come are parsed
+    (in runs of :func:`_pieces`)."""
     start = header.chunk_offsets[c_from]
     stop = header.chunk_offsets[c_to]
     c0 = header.chunk_columns_range(c_from)[0]
     c1 = header.chunk_columns_range(c_to - 1)[1]
     first_line = header.chunk_first_line(c_from)
     n_lines = (c1 - c0) * header.rows
+    o = None if origin is None else np.asarray(origin, np.float64)
+    m = header.matrix_array()
     buf = aligned_buffer(stop - start, start)
-    n = read(buf, start)
-    if n < buf.size:
-        raise PTXFormatError(header.path, first_line,
-                             f"file ends {buf.size - n} bytes early: it changed since it was "
-                             "indexed")
+    pending = ranges.start(buf, start)
     try:
-        parsed = parse_point_lines(buf, n_lines, header.n_values, header.matrix_array(),
-                                   None if origin is None else np.asarray(origin, np.float64))
-    except TextParseError as e:
-        message = e.message
-        if e.code == ERR_LINE_COUNT:
-            message += ": the file changed since it was indexed"
-        raise PTXFormatError(header.path, first_line + e.line_index, message) from None
+        parsed = empty_points(n_lines, header.n_values, o is not None)
+        for a, b in _pieces(header, c_from, c_to):
+            lo, hi = header.chunk_offsets[a] - start, header.chunk_offsets[b] - start
+            n = pending.wait(hi)
+            if n < hi:
+                raise PTXFormatError(header.path, first_line,
+                                     f"file ends {buf.size - n} bytes early: it changed since "
+                                     "it was indexed")
+            row = (header.chunk_columns_range(a)[0] - c0) * header.rows
+            rows = (header.chunk_columns_range(b - 1)[1] - c0) * header.rows - row
+            try:
+                parse_point_lines(buf[lo:hi], rows, header.n_values, m, o, into=(parsed, row))
+            except TextParseError as e:
+                message = e.message
+                if e.code == ERR_LINE_COUNT:
+                    message += ": the file changed since it was indexed"
+                raise PTXFormatError(header.path, first_line + row + e.line_index,
+                                     message) from None
+    finally:
+        pending.stop()
     shape = (c1 - c0, header.rows)
     return ScanChunk(
         xyz=parsed.xyz.reshape(*shape, 3),

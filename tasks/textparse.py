@@ -43,6 +43,7 @@ __all__ = [
     "record_line_starts",
     "parse_floats",
     "parse_point_lines",
+    "empty_points",
     "format_point_lines",
     "format_line_bytes",
 ]
@@ -787,9 +788,19 @@ class ParsedPoints:
     offsets: np.ndarray | None = None  #: (n, 3) float32 metres from ``origin``, when asked
 
 
+def empty_points(n_lines: int, n_values: int, offsets: bool = False) -> ParsedPoints:
+    """Uninitialised arrays for ``n_lines`` points, for :func:`parse_point_lines` ``into``."""
+    if n_values not in (4, 7):
+        raise ValueError(f"n_values must be 4 or 7, not {n_values}")
+    return ParsedPoints(
+        np.empty((n_lines, 3), dtype=np.float64), np.empty(n_lines, dtype=np.float32),
+        np.empty((n_lines, 3), dtype=np.uint8) if n_values == 7 else None,
+        np.empty((n_lines, 3), dtype=np.float32) if offsets else None)
+
+
 def parse_point_lines(
     buf: np.ndarray, n_lines: int, n_values: int, matrix: np.ndarray,
-    origin: np.ndarray | None = None,
+    origin: np.ndarray | None = None, *, into: tuple[ParsedPoints, int] | None = None,
 ) -> ParsedPoints:
     """Parse exactly ``n_lines`` PTX point lines and map them to world coordinates.
 
@@ -808,10 +819,16 @@ def parse_point_lines(
         minus ``origin`` in float64, rounded to float32), and ``xyz`` as those offsets make it
         again (``origin + float64(offset)``), in the same pass.
 
+    into : (ParsedPoints, int), optional
+        Arrays of :func:`empty_points` (with offsets where ``origin`` is given) and the row
+        of the first line: the lines are parsed into rows ``[row, row + n_lines)`` of them, so
+        a long run of lines can be parsed piece by piece as its bytes arrive.
+
     Returns
     -------
     ParsedPoints
-        A point with x = y = z = 0 is a missing return: xyz and intensity NaN, rgb 0.
+        A point with x = y = z = 0 is a missing return: xyz and intensity NaN, rgb 0. With
+        ``into``, its arrays (all rows).
 
     Raises
     ------
@@ -828,19 +845,22 @@ def parse_point_lines(
     m = np.ascontiguousarray(matrix, dtype=np.float64)
     if m.shape != (4, 4):
         raise ValueError(f"matrix must be 4 x 4, not {m.shape}")
-    xyz = np.empty((n_lines, 3), dtype=np.float64)
-    inten = np.empty(n_lines, dtype=np.float32)
-    rgb = np.empty((n_lines if n_values == 7 else 0, 3), dtype=np.uint8)
+    out, row = (empty_points(n_lines, n_values, origin is not None), 0) if into is None else into
+    if (out.rgb is not None) != (n_values == 7) or (out.offsets is not None) != (origin is not None):
+        raise ValueError("the arrays given do not match n_values and origin")
+    if not 0 <= row <= out.xyz.shape[0] - n_lines:
+        raise ValueError(f"rows [{row}, {row + n_lines}) are outside the {out.xyz.shape[0]} given")
+    rows = slice(row, row + n_lines)
+    rgb = out.rgb[rows] if out.rgb is not None else np.empty((0, 3), dtype=np.uint8)
     o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
-    off = np.empty((0 if origin is None else n_lines, 3), dtype=np.float32)
-    done, code, line, pos, count = _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb,
-                                                      o, off)
+    off = out.offsets[rows] if out.offsets is not None else np.empty((0, 3), dtype=np.float32)
+    done, code, line, pos, count = _parse_point_lines(buf, n_lines, n_values, m, out.xyz[rows],
+                                                      out.intensity[rows], rgb, o, off)
     if code != OK:
         raise TextParseError(
             int(line), _point_message(buf, int(code), int(pos), int(count), n_values,
                                       n_lines, int(done)), int(code))
-    return ParsedPoints(xyz, inten, rgb if n_values == 7 else None,
-                        None if origin is None else off)
+    return out
 
 
 def _point_message(buf, code, pos, count, n_values, n_lines, done) -> str:

@@ -69,6 +69,8 @@ class ChunkJob:
     start_byte: int
     stop_byte: int
     sections_origin: tuple[float, float, float] | None = None
+    #: the byte offsets of columns lo..hi (the task parses them in pieces as they are read)
+    column_offsets: tuple[int, ...] | None = None
 
     @property
     def key(self) -> str:
@@ -100,7 +102,7 @@ def chunk_jobs(plan: ScanPlan, columns_header: ScanHeader,
         c0, c1 = h.chunk_columns_range(c)
         lo, hi = tile_block_range(c0, c1, h.columns) if sections_origin else (c0, c1)
         jobs.append(ChunkJob(plan, c, lo, hi, int(offsets[lo]), int(offsets[hi]),
-                             sections_origin))
+                             sections_origin, tuple(int(o) for o in offsets[lo:hi + 1])))
     return jobs
 
 
@@ -142,7 +144,8 @@ def ingest_chunk(job: ChunkJob, store_url: str, slicing: Slicing | None) -> Inge
         # the points as the store keeps them (float32 offsets from the scan's origin), and in
         # world metres as those make them again: a tile sliced here and one sliced from
         # points/ agree bit for bit
-        data = read_columns(h, job.lo, job.hi, job.start_byte, job.stop_byte, origin)
+        data = read_columns(h, job.lo, job.hi, job.start_byte, job.stop_byte, origin,
+                            column_offsets=job.column_offsets)
     except PTXFormatError as exc:
         raise PTXFormatError(exc.path, exc.line, f"{exc.message} (stage ingest: scan {plan.k}, "
                              f"chunk {chunk}, columns {c0}-{c1 - 1})") from None

@@ -170,3 +170,37 @@ def test_ptx_reads_are_the_same_from_a_local_file_and_from_fsspec(tmp_path):
             np.testing.assert_array_equal(x.intensity, y.intensity)
             if x.rgb is not None:
                 np.testing.assert_array_equal(x.rgb, y.rgb)
+
+
+def test_a_read_in_a_thread_gives_its_bytes_as_they_come(data_file):
+    path, data = data_file
+    _uncache(path)
+    with RangeReader(path) as r:
+        out = aligned_buffer(SIZE, 0)
+        pending = r.start(out, 0)
+        seen = [pending.wait(k) for k in (1, lr.DIRECT_BLOCK, 2 * lr.DIRECT_BLOCK + 1, SIZE)]
+        assert all(a >= k for a, k in zip(seen, (1, lr.DIRECT_BLOCK, 2 * lr.DIRECT_BLOCK + 1,
+                                                   SIZE), strict=True))
+        assert seen == sorted(seen) and seen[-1] == SIZE
+        assert out.tobytes() == data
+        # past the end of the file: the read ends with what there is
+        tail = aligned_buffer(10_000, SIZE - 100)
+        assert r.start(tail, SIZE - 100).wait(10_000) == 100
+        assert tail[:100].tobytes() == data[-100:]
+        # a read still running when the reader closes is stopped first
+        _uncache(path)
+        r.start(aligned_buffer(SIZE, 0), 0)
+    assert r._pending is None
+
+
+def test_a_failed_read_raises_in_the_waiting_thread(data_file, monkeypatch):
+    path, _ = data_file
+
+    def failing(self, *a, **k):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(RangeReader, "readinto", failing)
+    with RangeReader(path) as r:
+        pending = r.start(aligned_buffer(100, 0), 0)
+        with pytest.raises(OSError, match="Input/output error"):
+            pending.wait(100)

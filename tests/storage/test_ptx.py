@@ -10,6 +10,7 @@ import fsspec
 import numpy as np
 import pytest
 
+import storage.ptx as ptx
 from storage.errors import PTXFormatError
 from storage.ptx import (
     PTXScan,
@@ -450,3 +451,52 @@ def test_read_columns_error_names_the_absolute_line(tmp_path: Path) -> None:
         read_columns(h, 1, 3, h.chunk_offsets[1], h.chunk_offsets[3])
     assert e.value.line == 16
     assert e.value.message == "'abc' is not a number"
+
+
+@pytest.mark.parametrize("piece_bytes", [1, 100, 4 << 20])
+def test_read_columns_in_pieces_is_the_same_read(tmp_path: Path, monkeypatch,
+                                                 piece_bytes: int) -> None:
+    """Columns parsed piece by piece as they are read (``column_offsets``) are the columns
+    parsed at once, for pieces of one column, of a few, of all."""
+    monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", piece_bytes)
+    rng = np.random.default_rng(9)
+    path = str(tmp_path / "pieces.ptx")
+    write_ptx(path, [_random_scan(rng, 40, 13, False), _random_scan(rng, 11, 6, True)])
+    origin = (637000.0, 849000.0, 430.0)
+    for h in index_ptx(path, 1):
+        off = h.chunk_offsets
+        for c0, c1 in [(0, h.columns), (3, 9), (h.columns - 1, h.columns)]:
+            whole = read_columns(h, c0, c1, off[c0], off[c1], origin)
+            part = read_columns(h, c0, c1, off[c0], off[c1], origin,
+                                column_offsets=off[c0:c1 + 1])
+            np.testing.assert_array_equal(part.xyz, whole.xyz)
+            np.testing.assert_array_equal(part.offsets, whole.offsets)
+            np.testing.assert_array_equal(part.intensity, whole.intensity)
+            if whole.rgb is not None:
+                np.testing.assert_array_equal(part.rgb, whole.rgb)
+        with pytest.raises(ValueError, match="column offsets do not fit"):
+            read_columns(h, 0, 3, off[0], off[3], column_offsets=off[0:3])
+
+
+def test_a_bad_token_in_a_later_piece_names_its_line(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", 200)
+    rng = np.random.default_rng(10)
+    path = str(tmp_path / "bad-piece.ptx")
+    write_ptx(path, [_random_scan(rng, 40, 13, False)])
+    (h,) = index_ptx(path, 1)
+    lines = Path(path).read_text().split("\n")
+    bad = h.data_line + 30 * h.rows + 5  # 1-based: column 30, row 5
+    fields = lines[bad - 1].split()
+    fields[2] = "1.2.3"
+    lines[bad - 1] = " ".join(fields)
+    Path(path).write_text("\n".join(lines))
+    (h,) = index_ptx(path, 1)
+    off = h.chunk_offsets
+    with pytest.raises(PTXFormatError) as e:
+        read_columns(h, 0, h.columns, off[0], off[-1], column_offsets=off)
+    assert e.value.line == bad
+    assert e.value.message == "'1.2.3' is not a number"
+    # cut short after indexing: the pieces before the end are parsed, then the file ends
+    Path(path).write_bytes(Path(path).read_bytes()[: off[35]])
+    with pytest.raises(PTXFormatError, match="bytes early: it changed since it was indexed"):
+        read_columns(h, 32, h.columns, off[32], off[-1], column_offsets=off[32:])

@@ -35,6 +35,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
+from storage.directstore import DirectLocalStore, read_file, write_file
 from storage.errors import StoreError
 
 log = logging.getLogger(__name__)
@@ -94,6 +95,15 @@ def _fs_and_path(url: str) -> tuple[fsspec.AbstractFileSystem, str]:
     return fs, path
 
 
+def _zarr_store(url: str, *, read_only: bool) -> Any:
+    """What Zarr opens: a local store with its large objects written and read directly
+    (:mod:`storage.directstore`), else the URL (fsspec)."""
+    fs, path = _fs_and_path(url)
+    if _is_local(fs):
+        return DirectLocalStore(path, read_only=read_only)
+    return str(url)
+
+
 def store_exists(url: str) -> bool:
     """Whether a Zarr group exists at ``url``."""
     fs, path = _fs_and_path(url)
@@ -128,8 +138,7 @@ def _write_raw(fs: fsspec.AbstractFileSystem, path: str, a: np.ndarray) -> None:
     """An array's bytes (C order) as one file (one put on an object store)."""
     data = memoryview(a.reshape(-1)).cast("B") if a.size else b""
     if _is_local(fs):
-        with open(path, "wb") as f:
-            f.write(data)
+        write_file(path, data)  # large ones directly, past the page cache
     else:
         fs.pipe_file(path, bytes(data))
 
@@ -140,7 +149,8 @@ def _read_raw(fs: fsspec.AbstractFileSystem, path: str, dtype: np.dtype, first: 
     if count <= 0:
         return np.empty(0, dtype=dtype)
     if _is_local(fs):
-        out = np.fromfile(path, dtype=dtype, count=count, offset=first * dtype.itemsize)
+        raw = read_file(path, first * dtype.itemsize, count * dtype.itemsize)
+        out = raw[:raw.size - raw.size % dtype.itemsize].view(dtype)
     else:
         data = fs.cat_file(path, start=first * dtype.itemsize,
                            end=(first + count) * dtype.itemsize)
@@ -186,7 +196,7 @@ class FurnaceStore:
         """Create a new, empty store with the given root attributes."""
         if store_exists(url) and not overwrite:
             raise StoreError(f"{url}: a store exists already (use --force to replace it)")
-        group = zarr.open_group(str(url), mode="w", zarr_format=3)
+        group = zarr.open_group(_zarr_store(url, read_only=False), mode="w", zarr_format=3)
         base = {"format_version": FORMAT_VERSION, "stages": {}}
         group.attrs.update({**base, **dict(attrs)})
         return cls(url, group, writable=True)
@@ -197,7 +207,8 @@ class FurnaceStore:
         if not store_exists(url):
             raise StoreError(f"{url}: no furnace store there")
         try:
-            group = zarr.open_group(str(url), mode=mode, zarr_format=3)
+            group = zarr.open_group(_zarr_store(url, read_only=mode == "r"), mode=mode,
+                                    zarr_format=3)
         except Exception as exc:  # a corrupt zarr.json, a permission problem
             raise StoreError(f"{url}: cannot open the store: {exc}") from exc
         if "format_version" not in group.attrs:

@@ -2,7 +2,7 @@
 the same PTX files, in the same run.
 
     python benchmarks/bench_run.py [--points 20] [--repeats 3] [--workers 2] [--methods nominal]
-        [--no-cloudcompare]
+        [--no-cloudcompare] [--cold]
 
 Reports points per second per core of the whole run and per stage (medians), the ratio of our
 whole run to CloudCompare's load time (``QT_QPA_PLATFORM=offscreen CloudCompare -SILENT -O FILE``
@@ -12,7 +12,10 @@ latest run's numbers at the top level, and under ``by_workers`` the latest run o
 count (with its date), from which ``speedup_1_to_2`` is taken when both are there.
 
 Every repeat's time is kept (``run_s_each``): the first repeat also pays the workers' first
-imports and numba cache loads (about 1-3 s), which the median of two repeats halves.
+imports and numba cache loads (about 1-3 s), which the median of two repeats halves. With
+``--cold`` the PTX files are dropped from the page cache before every run (as scans just copied
+over from a scanner, or a job larger than the cache: the 446 M furnace's 16 GB of PTX and its
+store do not both fit 24 GB), to ``run-<methods>-<N>M-cold.json``.
 
     python benchmarks/bench_run.py --each nominal,strips,bspline,robust [--repeats 3]
 
@@ -36,7 +39,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # the repository
 
-from common import WORK, clear_store, median, simulated, worker_peak_rss_mb, write_results  # noqa: E402
+from common import (  # noqa: E402
+    WORK,
+    clear_store,
+    drop_from_page_cache,
+    median,
+    simulated,
+    worker_peak_rss_mb,
+    write_results,
+)
 
 
 def cloudcompare_load(files: list[Path]) -> float | None:
@@ -64,6 +75,9 @@ def main() -> None:
     ap.add_argument("--pixel-m", type=float, default=None, help="map pixel (default: auto)")
     ap.add_argument("--no-cloudcompare", action="store_true",
                     help="skip the CloudCompare load (quick iterations; the ratio is then null)")
+    ap.add_argument("--cold", action="store_true",
+                    help="drop the PTX files from the page cache before every run (results "
+                         "named ...-cold)")
     ap.add_argument("--each", default=None,
                     help="comma-separated methods to run one at a time, against nominal")
     args = ap.parse_args()
@@ -83,6 +97,8 @@ def main() -> None:
     with Runner(None, workers=args.workers) as runner:
         for _ in range(args.repeats):
             clear_store(cfg.store)
+            if args.cold:
+                drop_from_page_cache(files)
             t0 = time.perf_counter()
             summary = run_job(cfg, runner, force=True)
             totals.append(time.perf_counter() - t0)
@@ -108,9 +124,12 @@ def main() -> None:
         "cloudcompare_load_s": None if cc is None else round(cc, 3),
         "run_over_cloudcompare_load": None if cc is None else round(whole / cc, 3),
         "repeats": args.repeats,
+        "ptx_cold": args.cold,
     }
     print(row, file=sys.stderr)
     name = f"run-{args.methods.replace(',', '+')}-{points // 1_000_000}M"
+    if args.cold:
+        name += "-cold"
     if args.pixel_m is not None:  # a map size of its own, not a worker count of the default
         name += f"-{round(row['map_megapixels'])}mpx"
     by_workers = previous_by_workers(name)

@@ -72,6 +72,17 @@ def write_results(name: str, data: dict[str, Any]) -> Path:
     return path
 
 
+def drop_from_page_cache(paths: list[Path]) -> None:
+    """Drop the files' pages from the OS page cache (their clean pages: no root needed), so the
+    next run reads them from the disk, as it would scans just copied over from a scanner."""
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
 def drop_page_cache_hint() -> None:
     """Reading the files once brings them into the OS cache, as PERFORMANCE.md measured."""
     subprocess.run(["sync"], check=False)

@@ -8,12 +8,15 @@ takes again is faulted in) new files are written at 0.3-0.45 GB/s through the ca
 cached pages runs at 7.8 GB/s: it is the fresh pages that cost). A 60 M point run writes 1.6 GB
 (the points, the staged tiles, the sections and the map).
 
-So objects of at least :data:`DIRECT_MIN_BYTES` (a point chunk, a staged tile) are copied into
-an aligned buffer, written with ``O_DIRECT`` to a temporary file that is cut to their length and
-renamed into place (as Zarr's own writes: a reader never sees half an object), and read back
-with :class:`~storage.localread.RangeReader` (the page cache for what it holds, the disk past
-it). Smaller objects (metadata, small map chunks) and anything where ``O_DIRECT`` is refused go
-through the page cache as before; the bytes in the files are the same either way.
+So objects of at least :data:`DIRECT_MIN_BYTES` are copied into an aligned buffer, written with
+``O_DIRECT`` to a temporary file that is cut to their length and renamed into place (as Zarr's
+own writes: a reader never sees half an object), and read back whole with
+:class:`~storage.localread.RangeReader` (the page cache for what it holds, the disk past it).
+The furnace store does this for its point chunks alone (``points/``: 42 % of a run's writes,
+written once, read once whole by the raster stage); objects read again and again or in many
+small pieces (the map, the staged tiles: the regions stage, the tile server, the gathers of the
+fit) stay in the page cache, as do small objects and anything where ``O_DIRECT`` is refused; the
+bytes in the files are the same either way.
 """
 
 from __future__ import annotations
@@ -110,10 +113,25 @@ def read_file(path: str | os.PathLike[str], first: int = 0, count: int | None = 
 
 
 class DirectLocalStore(LocalStore):
-    """Zarr's local store, with its large objects written and read directly (module docstring)."""
+    """Zarr's local store, with the large objects under ``direct_prefix`` (all of them by
+    default) written and read directly (module docstring)."""
+
+    def __init__(self, root: Path | str, *, read_only: bool = False,
+                 direct_prefix: str = "") -> None:
+        super().__init__(root, read_only=read_only)
+        self.direct_prefix = direct_prefix
+
+    def with_read_only(self, read_only: bool = False) -> DirectLocalStore:
+        return type(self)(self.root, read_only=read_only, direct_prefix=self.direct_prefix)
+
+    def __eq__(self, other: object) -> bool:
+        return (isinstance(other, DirectLocalStore) and self.root == other.root
+                and self.direct_prefix == other.direct_prefix)
+
+    __hash__ = None  # type: ignore[assignment]
 
     async def _set(self, key: str, value: Buffer, exclusive: bool = False) -> None:
-        if exclusive or len(value) < DIRECT_MIN_BYTES:
+        if exclusive or len(value) < DIRECT_MIN_BYTES or not key.startswith(self.direct_prefix):
             return await super()._set(key, value, exclusive=exclusive)
         if not self._is_open:
             await self._open()
@@ -124,7 +142,7 @@ class DirectLocalStore(LocalStore):
 
     async def get(self, key: str, prototype: BufferPrototype | None = None,
                   byte_range: ByteRequest | None = None) -> Buffer | None:
-        if byte_range is not None:
+        if byte_range is not None or not key.startswith(self.direct_prefix):
             return await super().get(key, prototype, byte_range)
         if prototype is None:
             prototype = default_buffer_prototype()

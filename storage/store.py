@@ -35,7 +35,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
-from storage.directstore import DirectLocalStore, read_file, write_file
+from storage.directstore import DirectLocalStore
 from storage.errors import StoreError
 
 log = logging.getLogger(__name__)
@@ -96,11 +96,11 @@ def _fs_and_path(url: str) -> tuple[fsspec.AbstractFileSystem, str]:
 
 
 def _zarr_store(url: str, *, read_only: bool) -> Any:
-    """What Zarr opens: a local store with its large objects written and read directly
+    """What Zarr opens: a local store whose point chunks are written and read directly
     (:mod:`storage.directstore`), else the URL (fsspec)."""
     fs, path = _fs_and_path(url)
     if _is_local(fs):
-        return DirectLocalStore(path, read_only=read_only)
+        return DirectLocalStore(path, read_only=read_only, direct_prefix="points/")
     return str(url)
 
 
@@ -138,7 +138,8 @@ def _write_raw(fs: fsspec.AbstractFileSystem, path: str, a: np.ndarray) -> None:
     """An array's bytes (C order) as one file (one put on an object store)."""
     data = memoryview(a.reshape(-1)).cast("B") if a.size else b""
     if _is_local(fs):
-        write_file(path, data)  # large ones directly, past the page cache
+        with open(path, "wb") as f:
+            f.write(data)
     else:
         fs.pipe_file(path, bytes(data))
 
@@ -149,8 +150,7 @@ def _read_raw(fs: fsspec.AbstractFileSystem, path: str, dtype: np.dtype, first: 
     if count <= 0:
         return np.empty(0, dtype=dtype)
     if _is_local(fs):
-        raw = read_file(path, first * dtype.itemsize, count * dtype.itemsize)
-        out = raw[:raw.size - raw.size % dtype.itemsize].view(dtype)
+        out = np.fromfile(path, dtype=dtype, count=count, offset=first * dtype.itemsize)
     else:
         data = fs.cat_file(path, start=first * dtype.itemsize,
                            end=(first + count) * dtype.itemsize)

@@ -12,9 +12,12 @@ beside its store, so most of them come from the disk on every run.
 :class:`RangeReader` therefore reads a range in runs of pages that are all cached or all not,
 at most :data:`DIRECT_BLOCK` bytes each, found with ``mincore`` (which only looks: a
 non-blocking read that misses, ``RWF_NOWAIT``, starts the kernel's read-ahead of the pages it
-missed and measured 1.5-1.7 GB/s on the same reads): a cached run is copied from the cache, a
-run that is not is read with ``O_DIRECT`` in whole aligned blocks into the caller's buffer (no
-second copy, no page of cache). A direct read needs the buffer's address congruent to the file
+missed and measured 1.5-1.7 GB/s on the same reads): a cached run of at least
+:data:`MIN_CACHED_RUN` bytes is copied from the cache, the rest is read with ``O_DIRECT`` in
+whole aligned blocks into the caller's buffer (no second copy, no page of cache). The short
+cached runs go with the direct reads: a file the kernel has partly evicted, page by page, keeps
+a page here and there, and reading around each of them took requests of a few KiB (a chunk of
+such a file: 400 ns a line, against 45 from the cache). A direct read needs the buffer's address congruent to the file
 offset modulo :data:`ALIGN`, with ``ALIGN`` bytes of slack on both sides; :func:`aligned_buffer`
 makes such buffers. Where any of this is missing (not Linux, a file system without
 ``O_DIRECT``, a buffer not placed for it) the range is read buffered, as any file is, with the
@@ -39,6 +42,8 @@ __all__ = ["ALIGN", "DIRECT_BLOCK", "PendingRead", "RangeReader", "aligned_buffe
 ALIGN = 4096
 #: bytes read at most in one run of cached or uncached pages
 DIRECT_BLOCK = 8 << 20
+#: cached runs shorter than this are read directly with the pages around them
+MIN_CACHED_RUN = 1 << 20
 
 _O_DIRECT = getattr(os, "O_DIRECT", None)
 #: errors that mean "not supported here" (the read goes on buffered)
@@ -102,6 +107,7 @@ class RangeReader:
             self._direct = True
         #: bytes copied from the page cache, read from the disk directly, read buffered
         self.cached = self.direct = self.buffered = 0
+        self.direct_reads = 0  #: read requests past the cache
 
     def close(self) -> None:
         """Stop the read in progress (if any) and close the file."""
@@ -184,11 +190,18 @@ class RangeReader:
                 return None, stop
         finally:
             _LIBC.munmap(addr, length)
-        resident = vec & 1
-        change = np.flatnonzero(resident != resident[0])
-        if change.size:
-            stop = min(stop, p0 + int(change[0]) * _PAGE)
-        return bool(resident[0]), stop
+        # runs of cached pages: [starts, ends) in pages from p0
+        edges = np.diff(np.concatenate(([0], vec & 1, [0])).astype(np.int8))
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+        long = -(-MIN_CACHED_RUN // _PAGE)
+        if starts.size and starts[0] == 0 and (ends[0] >= long or ends[0] == vec.size):
+            return True, min(stop, p0 + int(ends[0]) * _PAGE)
+        # past the cache to the next long cached run: the short ones between (pages the kernel
+        # kept here and there) are read directly with the rest, not in requests of a page
+        later = starts[(ends - starts >= long) & (starts > 0)]
+        if later.size:
+            stop = min(stop, p0 + int(later[0]) * _PAGE)
+        return False, stop
 
     def _from_disk(self, out: np.ndarray, got: int, stop: int, offset: int) -> int | None:
         """Bytes ``[offset + got, stop)`` of the range read past the cache, in whole aligned
@@ -216,6 +229,7 @@ class RangeReader:
             return None
         new = max(0, min(a0 + k, stop) - pos)
         self.direct += new
+        self.direct_reads += 1
         return new
 
     def _buffered(self, mv: memoryview, got: int, stop: int, offset: int,

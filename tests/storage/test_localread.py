@@ -76,7 +76,7 @@ def test_ranges_are_the_files_bytes_with_part_of_it_cached(data_file):
         os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_RANDOM)
         for a in (0, lr.DIRECT_BLOCK + 3 * ALIGN, 2 * lr.DIRECT_BLOCK + 100):
             f.seek(a)
-            f.read(5 * ALIGN)
+            f.read(2 * lr.MIN_CACHED_RUN)
     with RangeReader(path) as r:
         for offset, n in RANGES:
             out = aligned_buffer(n, offset)
@@ -204,3 +204,25 @@ def test_a_failed_read_raises_in_the_waiting_thread(data_file, monkeypatch):
         pending = r.start(aligned_buffer(100, 0), 0)
         with pytest.raises(OSError, match="Input/output error"):
             pending.wait(100)
+
+
+def test_pages_cached_here_and_there_are_read_with_the_rest(data_file):
+    """A file the kernel kept every fifth page of is read in a few large direct requests, not
+    one around every cached page; a long cached run is still copied from the cache."""
+    path, data = data_file
+    if not _direct_works(path):
+        pytest.skip("no O_DIRECT on this file system")
+    _uncache(path)
+    with open(path, "rb", buffering=0) as f:
+        os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_RANDOM)
+        for page in range(0, SIZE // ALIGN, 5):
+            f.seek(page * ALIGN)
+            f.read(1)
+        f.seek(2 * lr.DIRECT_BLOCK)
+        f.read(2 * lr.MIN_CACHED_RUN)  # one long cached run
+    with RangeReader(path) as r:
+        out = aligned_buffer(SIZE, 0)
+        assert r.readinto(out, 0) == SIZE
+        assert out.tobytes() == data
+        assert r.cached >= 2 * lr.MIN_CACHED_RUN - 2 * ALIGN
+        assert r.direct_reads <= 8, r.direct_reads

@@ -2,10 +2,11 @@
 
     python benchmarks/summary.py [--note TEXT]
 
-Reads the files the other benchmarks wrote (``run-*.json``, ``ingest.json``, ``tiles.json``,
-``table3.json``; a missing one leaves its entries out) and keeps, for each, the figures a reader
-compares: medians, per-core rates, stage times, peak memory and the ratios between runs of the
-same session (1 -> 2 workers, all methods or each method against nominal).
+Reads the files the other benchmarks wrote (``run-*.json``, ``-cold`` from ``bench_run.py
+--cold``; ``ingest.json``, ``tiles.json``, ``table3.json``; a missing one leaves its entries out)
+and keeps, for each, the figures a reader compares: medians, per-core rates, stage times, peak
+memory and the ratios between runs of the same session (1 -> 2 workers, all methods or each
+method against nominal).
 """
 
 from __future__ import annotations
@@ -60,6 +61,9 @@ def summarise(note: str | None = None) -> dict[str, Any]:
     paper_size = _load("run-nominal-446M")  # the paper's 446 M points (bench_run.py --points 446)
     if paper_size and "2" in paper_size.get("by_workers", {}):
         out["run_2_workers_446M"] = paper_size["by_workers"]["2"]
+    cold = _load("run-nominal-446M-cold")  # the same with the PTX dropped from the page cache
+    if cold and "2" in cold.get("by_workers", {}):
+        out["run_2_workers_446M_cold"] = cold["by_workers"]["2"]
     each = _load("run-each-20M")
     if each:
         out["run_each_method_alone"] = _run(each)

@@ -91,12 +91,15 @@ def _write_direct(tmp: Path, view: memoryview) -> bool:
             done += os.pwrite(fd, out[done:], done)
         os.ftruncate(fd, n)
     except OSError as e:
+        if e.errno not in _UNSUPPORTED:
+            raise
         os.close(fd)
-        if e.errno in _UNSUPPORTED:
-            tmp.unlink(missing_ok=True)
-            return False
-        raise
-    os.close(fd)
+        fd = -1
+        tmp.unlink(missing_ok=True)
+        return False
+    finally:
+        if fd >= 0:
+            os.close(fd)
     return True
 
 

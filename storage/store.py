@@ -35,7 +35,6 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
-from storage.directstore import DirectLocalStore
 from storage.errors import StoreError
 
 log = logging.getLogger(__name__)
@@ -93,15 +92,6 @@ def _dense(a: Any) -> zarr.Array:
 def _fs_and_path(url: str) -> tuple[fsspec.AbstractFileSystem, str]:
     fs, path = fsspec.core.url_to_fs(str(url))
     return fs, path
-
-
-def _zarr_store(url: str, *, read_only: bool) -> Any:
-    """What Zarr opens: a local store whose point chunks are written and read directly
-    (:mod:`storage.directstore`), else the URL (fsspec)."""
-    fs, path = _fs_and_path(url)
-    if _is_local(fs):
-        return DirectLocalStore(path, read_only=read_only, direct_prefix="points/")
-    return str(url)
 
 
 def store_exists(url: str) -> bool:
@@ -196,7 +186,7 @@ class FurnaceStore:
         """Create a new, empty store with the given root attributes."""
         if store_exists(url) and not overwrite:
             raise StoreError(f"{url}: a store exists already (use --force to replace it)")
-        group = zarr.open_group(_zarr_store(url, read_only=False), mode="w", zarr_format=3)
+        group = zarr.open_group(str(url), mode="w", zarr_format=3)
         base = {"format_version": FORMAT_VERSION, "stages": {}}
         group.attrs.update({**base, **dict(attrs)})
         return cls(url, group, writable=True)
@@ -207,8 +197,7 @@ class FurnaceStore:
         if not store_exists(url):
             raise StoreError(f"{url}: no furnace store there")
         try:
-            group = zarr.open_group(_zarr_store(url, read_only=mode == "r"), mode=mode,
-                                    zarr_format=3)
+            group = zarr.open_group(str(url), mode=mode, zarr_format=3)
         except Exception as exc:  # a corrupt zarr.json, a permission problem
             raise StoreError(f"{url}: cannot open the store: {exc}") from exc
         if "format_version" not in group.attrs:

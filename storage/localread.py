@@ -33,10 +33,11 @@ import os
 import sys
 import threading
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-__all__ = ["ALIGN", "DIRECT_BLOCK", "PendingRead", "RangeReader", "aligned_buffer"]
+__all__ = ["ALIGN", "DIRECT_BLOCK", "PendingRead", "RangeReader", "aligned_buffer", "readinto_at"]
 
 #: alignment of direct reads (offset, length and buffer address), bytes
 ALIGN = 4096
@@ -158,8 +159,7 @@ class RangeReader:
             if cached is None:  # no residency here: the rest as any file is read
                 return got + self._buffered(mv, got, n, offset, progress)
             if cached:
-                k = self._buffered(mv, got, stop - offset, offset)
-                self.buffered -= k
+                k = self._copy(mv, got, stop - offset, offset)
                 self.cached += k
             else:
                 k = self._from_disk(out, got, stop, offset)
@@ -237,10 +237,9 @@ class RangeReader:
         """Bytes ``[got, stop)`` of the range through the page cache, as any file is read (in
         pieces of :data:`DIRECT_BLOCK` where ``progress`` is told)."""
         start = got
-        self._f.seek(offset + got)
         while got < stop:
             end = stop if progress is None else min(stop, got + DIRECT_BLOCK)
-            k = self._f.readinto(mv[got:end])
+            k = self._copy(mv, got, end, offset)
             if not k:
                 break
             got += k
@@ -248,6 +247,23 @@ class RangeReader:
                 break
         self.buffered += got - start
         return got - start
+
+    def _copy(self, mv: memoryview, got: int, stop: int, offset: int) -> int:
+        """Bytes ``[got, stop)`` of the range read through the page cache: how many came."""
+        return readinto_at(self._f, mv[got:stop], offset + got)
+
+
+def readinto_at(f: Any, mv: memoryview, offset: int) -> int:
+    """Fill ``mv`` from ``offset`` of the open file ``f`` (any file object with ``seek`` and
+    ``readinto``); how many bytes came (fewer only where the file ends)."""
+    f.seek(offset)
+    n = 0
+    while n < len(mv):
+        got = f.readinto(mv[n:])
+        if not got:
+            break
+        n += got
+    return n
 
 
 class PendingRead:

@@ -38,7 +38,7 @@ import numpy as np
 from fsspec.implementations.local import LocalFileSystem
 
 from storage.errors import PTXFormatError
-from storage.localread import RangeReader, aligned_buffer
+from storage.localread import RangeReader, aligned_buffer, readinto_at
 from tasks.textparse import (
     ERR_LINE_COUNT,
     PointFormatError,
@@ -168,15 +168,8 @@ class _FsspecRanges:
         self._f = f
 
     def start(self, out: np.ndarray, offset: int) -> _Done:
-        self._f.seek(offset)
         mv = memoryview(out).cast("B") if out.size else memoryview(b"")
-        n = 0
-        while n < out.size:
-            got = self._f.readinto(mv[n:])
-            if not got:
-                break
-            n += got
-        return _Done(n)
+        return _Done(readinto_at(self._f, mv, offset))
 
 
 @contextlib.contextmanager

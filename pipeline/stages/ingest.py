@@ -59,18 +59,24 @@ class Slicing:
 @dataclass(frozen=True, slots=True)
 class ChunkJob:
     """One ingest task: chunk ``chunk`` of scan ``plan.k``, read as columns [lo, hi) (the chunk
-    plus the slicing halo) from bytes [start_byte, stop_byte); with ``sections_origin`` (the
-    store's, ``pipeline.stages.sections.sections_origin``), it also stages its sections tile."""
+    plus the slicing halo) from the byte offsets of columns lo..hi (``column_offsets``: the task
+    parses them in pieces as they are read); with ``sections_origin`` (the store's,
+    ``pipeline.stages.sections.sections_origin``), it also stages its sections tile."""
 
     plan: ScanPlan
     chunk: int
     lo: int
     hi: int
-    start_byte: int
-    stop_byte: int
+    column_offsets: tuple[int, ...]
     sections_origin: tuple[float, float, float] | None = None
-    #: the byte offsets of columns lo..hi (the task parses them in pieces as they are read)
-    column_offsets: tuple[int, ...] | None = None
+
+    @property
+    def start_byte(self) -> int:
+        return self.column_offsets[0]
+
+    @property
+    def stop_byte(self) -> int:
+        return self.column_offsets[-1]
 
     @property
     def key(self) -> str:
@@ -101,8 +107,8 @@ def chunk_jobs(plan: ScanPlan, columns_header: ScanHeader,
     for c in range(plan.n_chunks):
         c0, c1 = h.chunk_columns_range(c)
         lo, hi = tile_block_range(c0, c1, h.columns) if sections_origin else (c0, c1)
-        jobs.append(ChunkJob(plan, c, lo, hi, int(offsets[lo]), int(offsets[hi]),
-                             sections_origin, tuple(int(o) for o in offsets[lo:hi + 1])))
+        jobs.append(ChunkJob(plan, c, lo, hi, tuple(int(o) for o in offsets[lo:hi + 1]),
+                             sections_origin))
     return jobs
 
 

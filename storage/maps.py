@@ -15,12 +15,21 @@ from typing import Any
 
 import numpy as np
 import zarr
+from zarr.codecs import BloscCodec, BloscShuffle
 
 from storage.errors import StoreError
-from storage.store import BULK_CODECS, FurnaceStore
+from storage.store import FurnaceStore
 
 MAP_CHUNK = 512
 TILE = 256
+
+#: the maps' codec: lz4 on the float32 bytes as they are. A map is about half NaN (pixels no
+#: point fell in), whose runs lz4 finds as repeats of 4 bytes; the byte shuffle of the other bulk
+#: arrays (``storage.store.BULK_CODECS``) splits each NaN into 4 bytes of 4 planes and the noisy
+#: low bytes of the differences in between break the runs. Chunks of the 446 M point furnace's
+#: map (49 % finite), one codec thread: 0.675 of the raw size against 0.790, decoded at 2.09
+#: against 1.28 GB/s, encoded at 0.43 against 0.49; a 258 MB band written in 0.93 against 0.92 s
+MAP_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.noshuffle),)
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,7 +75,7 @@ def create_map(
         lg = g.require_group(str(lv.level))
         lg.create_array(
             "difference", shape=(lv.n_z, lv.n_theta), chunks=(chunk, chunk), dtype="f4",
-            fill_value=np.nan, compressors=BULK_CODECS, dimension_names=("z", "theta"),
+            fill_value=np.nan, compressors=MAP_CODECS, dimension_names=("z", "theta"),
             attributes={"units": "m", "long_name": "difference along the reference normal",
                         "positive": "wearing (away from the axis)"},
         )

@@ -27,7 +27,7 @@ import numpy as np
 
 from pipeline.config import JobConfig
 from pipeline.runner import Runner
-from pipeline.stages.sections import Piece, Writes, gather_rows
+from pipeline.stages.sections import Pieces, Writes, gather_rows
 from storage.errors import FurnaceError
 from storage.store import FurnaceStore, from_stored
 from tasks.axis import fit_axis
@@ -86,7 +86,7 @@ def circles_task(group: PlaneGroup, store_url: str, params: dict[str, Any], seed
     return _fit_group(group, store, offsets, origin, params, seed, stride)
 
 
-def circles_task_staged(item: tuple[PlaneGroup, list[Piece]], store_url: str,
+def circles_task_staged(item: tuple[PlaneGroup, Pieces], store_url: str,
                         params: dict[str, Any], seed: int,
                         stride: int) -> tuple[Any, np.ndarray]:
     """:func:`circles_task` on the group's rows gathered from the sections stage's staged

@@ -18,8 +18,9 @@ No process ever holds the whole section set.
 
 from __future__ import annotations
 
-import bisect
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 
@@ -130,17 +131,74 @@ class Piece:
     plane: int    # plane index i (0-based) of these rows
     scan: int
 
-    def __reduce__(self) -> tuple[type[Piece], tuple[str, int, int, int, int, int]]:
-        # ~10^5 of them go to the workers twice (circle fits, sections writes) at 446 M
-        # points: the dataclass's own pickling (fields() per object) took 4x the time
-        return Piece, (self.key, self.src, self.n, self.dst, self.plane, self.scan)
 
 
-def layout(results: list[TileResult], jobs: list[TileJob]) -> tuple[int, np.ndarray, list[Piece]]:
+#: the columns of a :class:`Pieces` table
+KEY, SRC, N, DST, PLANE, SCAN = range(6)
+
+
+class Pieces:
+    """Pieces as one int64 table, a row ``(key, src, n, dst, plane, scan)`` each, ``key`` an
+    index into ``keys`` (the staged tiles): a sequence of :class:`Piece` to read, one array to
+    send. A 446 M point job has ~10^5 pieces, which go to the workers twice (the circle fits
+    and the sections writes): 113 tasks of 900 Piece objects each took 3.6 s from submit to
+    their (trivial) results on a 2-worker cluster, as tables 0.8 s."""
+
+    __slots__ = ("keys", "table")
+
+    def __init__(self, keys: Sequence[str], table: np.ndarray) -> None:
+        self.keys = tuple(keys)
+        self.table = np.asarray(table, dtype=np.int64).reshape(-1, 6)
+
+    @classmethod
+    def of(cls, pieces: Pieces | Sequence[Piece]) -> Pieces:
+        """The table of a sequence of pieces (a table as it is)."""
+        if isinstance(pieces, Pieces):
+            return pieces
+        index: dict[str, int] = {}
+        rows = [(index.setdefault(p.key, len(index)), p.src, p.n, p.dst, p.plane, p.scan)
+                for p in pieces]
+        return cls(list(index), np.array(rows, dtype=np.int64).reshape(-1, 6))
+
+    def __len__(self) -> int:
+        return int(self.table.shape[0])
+
+    @overload
+    def __getitem__(self, i: int) -> Piece: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> Pieces: ...
+
+    def __getitem__(self, i: int | slice) -> Piece | Pieces:
+        if isinstance(i, slice):
+            return Pieces(self.keys, self.table[i])
+        k, src, n, dst, plane, scan = self.table[i].tolist()
+        return Piece(self.keys[k], src, n, dst, plane, scan)
+
+    def __iter__(self) -> Iterator[Piece]:
+        keys = self.keys
+        for k, src, n, dst, plane, scan in self.table.tolist():
+            yield Piece(keys[k], src, n, dst, plane, scan)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, (Pieces, list, tuple)):
+            return list(self) == list(other)
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __reduce__(self) -> tuple[type[Pieces], tuple[tuple[str, ...], np.ndarray]]:
+        return Pieces, (self.keys, self.table)
+
+    def __repr__(self) -> str:
+        return f"Pieces({len(self)} pieces of {len(self.keys)} tiles)"
+
+
+def layout(results: list[TileResult], jobs: list[TileJob]) -> tuple[int, np.ndarray, Pieces]:
     """Global CSR layout: (k0, offsets over planes, pieces in output order)."""
     live = [(r, j) for r, j in zip(results, jobs, strict=True) if r.counts.sum() > 0]
     if not live:
-        return 0, np.zeros(1, dtype=np.int64), []
+        return 0, np.zeros(1, dtype=np.int64), Pieces((), np.zeros((0, 6), dtype=np.int64))
     k0 = min(r.k_min for r, _ in live)
     k1 = max(r.k_min + r.counts.size for r, _ in live)
     n_planes = k1 - k0
@@ -154,52 +212,69 @@ def layout(results: list[TileResult], jobs: list[TileJob]) -> tuple[int, np.ndar
     dst = offsets[:-1, None] + (np.cumsum(table, axis=1) - table)
     src = np.cumsum(table, axis=0) - table
     planes, tiles = np.nonzero(table)
-    keys = [r.key for r, _ in live]
-    scans = [j.k for _, j in live]
-    pieces = [Piece(keys[t], s, n, d, i, scans[t]) for i, t, s, n, d in zip(
-        planes.tolist(), tiles.tolist(), src[planes, tiles].tolist(),
-        table[planes, tiles].tolist(), dst[planes, tiles].tolist(), strict=True)]
-    return k0, offsets, pieces
+    scans = np.array([j.k for _, j in live], dtype=np.int64)
+    rows = np.column_stack([tiles, src[planes, tiles], table[planes, tiles], dst[planes, tiles],
+                            planes, scans[tiles]])
+    return k0, offsets, Pieces([r.key for r, _ in live], rows)
 
 
-def split_pieces(pieces: list[Piece], chunk_points: int, n_points: int) -> list[tuple[int, list[Piece]]]:
-    """Assign pieces to output chunks (a piece crossing a chunk border is split)."""
-    out: list[tuple[int, list[Piece]]] = [
-        (c, []) for c in range(0, max(n_points, 0), chunk_points)]
-    for p in pieces:
-        a, b = p.dst, p.dst + p.n
-        if a // chunk_points == (b - 1) // chunk_points:  # the common case: inside one chunk
-            out[a // chunk_points][1].append(p)
-            continue
+def split_pieces(pieces: Pieces | Sequence[Piece], chunk_points: int,
+                 n_points: int) -> list[tuple[int, Pieces]]:
+    """Assign pieces to output chunks (a piece crossing a chunk border is split), each
+    chunk's in the order of ``pieces``."""
+    pieces = Pieces.of(pieces)
+    t = pieces.table[pieces.table[:, N] > 0]
+    starts = list(range(0, max(n_points, 0), chunk_points))
+    first = t[:, DST] // chunk_points
+    last = (t[:, DST] + t[:, N] - 1) // chunk_points
+    # the common case, a piece inside one chunk, as it is; one crossing a border in parts
+    inside = first == last
+    rows, chunk_of, order = [t[inside]], [first[inside]], [np.flatnonzero(inside)]
+    parts = []
+    for i in np.flatnonzero(~inside).tolist():
+        k, src, n, dst, plane, scan = t[i].tolist()
+        a, b = dst, dst + n
         while a < b:
             c = a // chunk_points
             end = min(b, (c + 1) * chunk_points)
-            out[c][1].append(Piece(p.key, p.src + (a - p.dst), end - a, a, p.plane, p.scan))
+            parts.append(((k, src + (a - dst), end - a, a, plane, scan), c, i))
             a = end
-    return out
+    if parts:
+        rows.append(np.array([p[0] for p in parts], dtype=np.int64))
+        chunk_of.append(np.array([p[1] for p in parts], dtype=np.int64))
+        order.append(np.array([p[2] for p in parts], dtype=np.int64))
+    rows_a, chunk_a, order_a = (np.concatenate(rows), np.concatenate(chunk_of),
+                                np.concatenate(order))
+    # by chunk, then by the piece's place in the input (a split piece's parts in order)
+    by = np.lexsort((np.arange(order_a.size), order_a, chunk_a))
+    rows_a, chunk_a = rows_a[by], chunk_a[by]
+    bounds = np.searchsorted(chunk_a, np.arange(len(starts) + 1))
+    return [(c, Pieces(pieces.keys, rows_a[bounds[i]:bounds[i + 1]]))
+            for i, c in enumerate(starts)]
 
 
-def gather_rows(store: FurnaceStore, pieces: list[Piece], start: int, n: int,
+def gather_rows(store: FurnaceStore, pieces: Pieces | Sequence[Piece], start: int, n: int,
                 origin: tuple[float, ...]) -> np.ndarray:
     """Rows [start, start + n) of the CSR points from the staged tiles, as float32 offsets
     from ``origin`` (the sections' origin); ``pieces`` are the pieces of exactly those rows."""
+    pieces = Pieces.of(pieces)
+    t = pieces.table
     xyz = np.empty((n, 3), dtype=POINT_DTYPE)
     # one read per staged tile: its pieces in these rows are consecutive planes, so they lie
     # in one short range of its plane-sorted arrays
-    by_key: dict[str, list[Piece]] = {}
-    for p in pieces:
-        by_key.setdefault(p.key, []).append(p)
-    for key, ps in by_key.items():
-        lo = min(p.src for p in ps)
-        hi = max(p.src + p.n for p in ps)
+    for k in dict.fromkeys(t[:, KEY].tolist()):
+        mine = t[t[:, KEY] == k]
+        lo = int(mine[:, SRC].min())
+        hi = int((mine[:, SRC] + mine[:, N]).max())
+        key = pieces.keys[k]
         meta = store.staged_meta(key)
         if meta is None:
             raise StoreError(f"{store.url}: no staged piece {key!r}")
         rows = _staged_offsets(store.read_staged(key, ["xyz"], lo, hi, meta=meta)["xyz"],
                                meta["attrs"].get("origin"), origin)
-        for p in ps:
-            a = p.dst - start
-            xyz[a:a + p.n] = rows[p.src - lo:p.src - lo + p.n]
+        for _k, src, m, dst, _plane, _scan in mine.tolist():
+            a = dst - start
+            xyz[a:a + m] = rows[src - lo:src - lo + m]
     return xyz
 
 
@@ -213,19 +288,20 @@ def _staged_offsets(rows: np.ndarray, staged_origin: list[float] | None,
     return to_stored(world, origin)
 
 
-def write_output_chunk(item: tuple[int, list[Piece]], store_url: str, chunk_points: int) -> int:
+def write_output_chunk(item: tuple[int, Pieces], store_url: str, chunk_points: int) -> int:
     """Gather one output chunk of the CSR arrays from the staged tiles and write it."""
     start, pieces = item
+    pieces = Pieces.of(pieces)
     store = FurnaceStore.open(store_url, mode="r+")
     n_total = store.section_layout().n_points
     n = min(chunk_points, n_total - start)
     xyz = gather_rows(store, pieces, start, n, store.section_origin())
     plane = np.empty(n, dtype=np.int32)
     scan = np.empty(n, dtype=np.int16)
-    for p in pieces:
-        a = p.dst - start
-        plane[a:a + p.n] = p.plane
-        scan[a:a + p.n] = p.scan
+    for _k, _src, m, dst, p_plane, p_scan in pieces.table.tolist():
+        a = dst - start
+        plane[a:a + m] = p_plane
+        scan[a:a + m] = p_scan
     store.write_sections(start, xyz, plane, scan)
     store.mark_task_done(STAGE, f"out-{start}", {"n": n})
     return n
@@ -256,14 +332,14 @@ class Writes:
     :class:`pipeline.runner.Pending`'s, and once every chunk is written the staged tiles are
     removed."""
 
-    def __init__(self, runner: Runner, store: FurnaceStore, outputs: list[tuple[int, list[Piece]]],
-                 chunk: int, pieces: list[Piece]) -> None:
+    def __init__(self, runner: Runner, store: FurnaceStore, outputs: list[tuple[int, Pieces]],
+                 chunk: int, pieces: Pieces | Sequence[Piece]) -> None:
         self.runner = runner
         self.store = store
         self.outputs = outputs
         self.chunk = chunk
-        self.pieces = pieces
-        self._dst = [p.dst for p in pieces]  # ascending: pieces are in output order
+        self.pieces = Pieces.of(pieces)
+        self._dst = self.pieces.table[:, DST]  # ascending: pieces are in output order
         self._pending: Pending | None = None
 
     def start(self) -> None:
@@ -281,10 +357,11 @@ class Writes:
         if self._pending is not None:
             self._pending.cancel()
 
-    def pieces_of(self, start: int, stop: int) -> list[Piece]:
+    def pieces_of(self, start: int, stop: int) -> Pieces:
         """The pieces of CSR rows [start, stop), which must be whole planes (a bisection: a
         446 M point job has ~10^5 pieces and ~50 plane groups)."""
-        return self.pieces[bisect.bisect_left(self._dst, start):bisect.bisect_left(self._dst, stop)]
+        lo, hi = np.searchsorted(self._dst, [start, stop], side="left").tolist()
+        return self.pieces[lo:hi]
 
 
 def run_sections(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> SectionSummary:

@@ -6,7 +6,7 @@ import pickle
 
 import numpy as np
 
-from pipeline.stages.sections import Piece, TileJob, TileResult, layout, split_pieces
+from pipeline.stages.sections import Piece, Pieces, TileJob, TileResult, layout, split_pieces
 
 
 def naive_layout(results, jobs):
@@ -82,3 +82,46 @@ def test_the_pieces_of_a_plane_group_are_those_of_its_rows():
 def test_pieces_go_to_a_worker_and_back_unchanged():
     pieces = [Piece("sections-s3-c7", 11, 5, 40_000_000_000, 812, 3), Piece("t", 0, 0, 0, 0, 0)]
     assert pickle.loads(pickle.dumps(pieces)) == pieces
+
+
+def naive_split(pieces, chunk_points, n_points):
+    """Every piece's rows grouped by the chunk they fall in, one piece per chunk, appended to
+    the chunk's list in input order."""
+    out = [(c, []) for c in range(0, n_points, chunk_points)]
+    for p in pieces:
+        by_chunk = {}
+        for row in range(p.dst, p.dst + p.n):
+            by_chunk.setdefault(row // chunk_points, []).append(row)
+        for c, rows in by_chunk.items():
+            out[c][1].append(Piece(p.key, p.src + rows[0] - p.dst, len(rows), rows[0], p.plane,
+                                   p.scan))
+    return out
+
+
+def test_split_pieces_matches_a_row_by_row_split():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        pieces, dst = [], 0
+        for _ in range(int(rng.integers(1, 30))):
+            n = int(rng.integers(1, 12))
+            pieces.append(Piece(f"s{int(rng.integers(0, 4))}", int(rng.integers(0, 50)), n, dst,
+                                int(rng.integers(0, 9)), int(rng.integers(0, 3))))
+            dst += n
+        chunk = int(rng.integers(1, 10))
+        got = split_pieces(pieces, chunk, dst)
+        want = naive_split(pieces, chunk, dst)
+        assert [c for c, _ in got] == [c for c, _ in want]
+        for (_, g), (_, w) in zip(got, want, strict=True):
+            assert list(g) == w
+
+
+def test_a_piece_table_is_the_sequence_of_its_pieces():
+    pieces = [Piece("sections-s3-c7", 11, 5, 40_000_000_000, 812, 3), Piece("t", 0, 2, 5, 0, 0),
+              Piece("sections-s3-c7", 16, 1, 7, 813, 3)]
+    table = Pieces.of(pieces)
+    assert len(table) == 3 and list(table) == pieces and table == pieces
+    assert table[1] == pieces[1] and table[1:] == pieces[1:]
+    assert len(table.keys) == 2  # each tile's key once
+    back = pickle.loads(pickle.dumps(table))
+    assert isinstance(back, Pieces) and back == pieces
+    assert Pieces.of(table) is table

@@ -35,9 +35,11 @@ from tasks._jit import ngjit
 from tasks.frame import AxisFrame
 
 __all__ = [
+    "STRIP",
     "BandOrder",
     "MapGrid",
     "band_order",
+    "band_strips",
     "chunk_ids",
     "cylindrical_finite",
     "group_by_chunk",
@@ -49,6 +51,7 @@ __all__ = [
     "rasterize_chunk",
     "rasterize_min_abs",
     "rasterize_pixels_min_abs",
+    "strips_to_block",
 ]
 
 TWO_PI = 2.0 * math.pi
@@ -618,6 +621,10 @@ def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray,
     return frame.rows_to_cylindrical(flat, o, finite_only=True)
 
 
+#: columns of a strip of a band's block as the band tasks fill it (see ``band_strips``)
+STRIP = 16
+
+
 @ngjit
 def _band_order(theta, z, n_theta, n_z, z_min_m, rows_per_m, cols_per_rad, band_cols,
                 band, pix, counts):  # pragma: no cover - compiled
@@ -629,10 +636,9 @@ def _band_order(theta, z, n_theta, n_z, z_min_m, rows_per_m, cols_per_rad, band_
             band[i] = -1
             continue
         b = c // band_cols
-        c0 = b * band_cols
-        w = min(band_cols, n_theta - c0)
+        cc = c - b * band_cols
         band[i] = b
-        pix[i] = r * w + (c - c0)
+        pix[i] = (cc // STRIP) * (n_z * STRIP) + r * STRIP + cc % STRIP
         counts[b] += 1
     starts = np.zeros(n_bands, dtype=np.int64)
     for b in range(1, n_bands):
@@ -676,8 +682,8 @@ class BandOrder:
     Attributes
     ----------
     pixel : ndarray
-        int32 flat index ``row * width + (col - band * band_cols)`` into the point's band block
-        (``n_z`` x ``width``, width = ``band_cols`` except for the last band).
+        int32 flat index into the point's band in strips (``band_strips``): with ``c = col -
+        band * band_cols``, ``(c // STRIP) * n_z * STRIP + row * STRIP + c % STRIP``.
     index : ndarray
         int64 position of each of these points in the input arrays.
     counts : ndarray
@@ -713,7 +719,7 @@ def band_order(theta_rad: np.ndarray, z_m: np.ndarray, *, grid: MapGrid,
     band_cols = int(band_cols)
     if band_cols < 1:
         raise ValueError(f"band_cols must be >= 1, got {band_cols}")
-    if grid.n_z * band_cols >= 2**31:
+    if grid.n_z * -(-band_cols // STRIP) * STRIP >= 2**31:
         raise ValueError(f"a band of {grid.n_z} x {band_cols} pixels overflows int32 indices")
     n_bands = -(-grid.n_theta // band_cols)
     n = theta.shape[0]
@@ -759,6 +765,25 @@ def kept_differences(diff_m: np.ndarray, order: BandOrder, *,
     return out, kept
 
 
+def band_strips(n_z: int, width: int) -> np.ndarray:
+    """An empty (NaN) band of ``n_z`` x ``width`` pixels as ``band_order``'s pixels index it:
+    strips of ``STRIP`` columns, each strip's rows one after another, shape (strips, n_z,
+    STRIP) (the last strip padded).
+
+    A scan's column climbs the wall, so the points of a tile come to a band a row apart at
+    nearly one column: in a row-major block each lands on a page of its own (a 15 758 x 4096
+    band of the 446 M point furnace: 22 ns a point), in strips 64 bytes after the last one
+    (7.7 ns); back to rows (``strips_to_block``) takes 0.05 s for the 258 MB."""
+    return np.full((-(-int(width) // STRIP), int(n_z), STRIP), np.nan, dtype=np.float32)
+
+
+def strips_to_block(strips: np.ndarray, width: int) -> np.ndarray:
+    """A band filled in strips (``band_strips``) as its (n_z, width) block, C-contiguous."""
+    n_strips, n_z, strip = strips.shape
+    rows = strips.transpose(1, 0, 2).reshape(n_z, n_strips * strip)
+    return np.ascontiguousarray(rows[:, :int(width)])
+
+
 @ngjit
 def _rasterize_pixels(pixel, diff, out):  # pragma: no cover - compiled
     # the keep rule of _rasterize_min_abs: min (|d|, d), -0.0 stored as +0.0; a NaN
@@ -780,7 +805,7 @@ def _rasterize_pixels(pixel, diff, out):  # pragma: no cover - compiled
 
 
 def rasterize_pixels_min_abs(pixel: np.ndarray, diff_m: np.ndarray, out: np.ndarray) -> int:
-    """Scatter points in a ``band_order`` into their band block, keeping min |diff|.
+    """Scatter points in a ``band_order`` into their band, keeping min |diff|.
 
     Parameters
     ----------
@@ -790,8 +815,9 @@ def rasterize_pixels_min_abs(pixel: np.ndarray, diff_m: np.ndarray, out: np.ndar
         float32 differences, metres, one per pixel index (from ``kept_differences``; NaN:
         not kept, skipped).
     out : ndarray
-        The band's 2-D float32 block, C-contiguous and writable, NaN where still empty; updated
-        in place (the same order-independent rule as ``rasterize_min_abs``).
+        The band as ``band_strips`` makes it (float32, C-contiguous and writable, NaN where
+        still empty; any such array of as many pixels takes flat indices); updated in place
+        (the same order-independent rule as ``rasterize_min_abs``).
 
     Returns
     -------

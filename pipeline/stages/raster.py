@@ -38,17 +38,23 @@ from tasks.frame import AxisFrame
 from tasks.profile import profile_radius, segments_from_dicts
 from tasks.pyramid import downsample2, pyramid_shapes
 from tasks.raster import (
+    STRIP,
     MapGrid,
     band_order,
+    band_strips,
     cylindrical_finite,
     kept_differences,
     pixel_from_spacing,
     plan_grid,
     rasterize_pixels_min_abs,
+    strips_to_block,
 )
 from tasks.surfaces import surface_class
 
 STAGE = "raster"
+#: how the staged pixels index a band (``tasks.raster.band_order``): a resumed stage reuses
+#: staged tiles of this layout only
+PIXEL_LAYOUT = f"strips-{STRIP}"
 QUICKLOOK_WIDTH = 2000
 QUICKLOOK_MIN_WIDTH = 500
 
@@ -177,7 +183,7 @@ def band_task(b: int, store_url: str, methods: list[str], plan: RasterPlan, keys
     store = FurnaceStore.open(store_url, mode="r+")
     col0 = b * plan.band_cols
     width = min(plan.band_cols, plan.grid.n_theta - col0)
-    blocks = {m: np.full((plan.grid.n_z, width), np.nan, dtype=np.float32) for m in methods}
+    blocks = {m: band_strips(plan.grid.n_z, width) for m in methods}
     stored = dict.fromkeys(methods, 0)
     names = ["pixel", *(_diff_name(m) for m in methods)]
     for key, start, n in zip(keys, starts, counts, strict=True):
@@ -186,7 +192,7 @@ def band_task(b: int, store_url: str, methods: list[str], plan: RasterPlan, keys
             stored[m] += rasterize_pixels_min_abs(pts["pixel"], pts[_diff_name(m)], blocks[m])
         del pts
     for m in methods:
-        block = blocks.pop(m)
+        block = strips_to_block(blocks.pop(m), width)
         maps.write_block(store, m, 0, 0, col0, block)
         for level in range(1, plan.band_levels + 1):
             block = downsample2(block)
@@ -258,7 +264,8 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
     still running tasks that finish the pyramids and quicklooks (level 0 is complete, so the
     regions stage can start beside them). The stage is complete when they are."""
     done = store.done_tasks(STAGE)
-    if "maps" not in done:
+    if done.get("maps", {}).get("pixel_layout") != PIXEL_LAYOUT:
+        # not started, or by a version that staged its pixels otherwise: from the start
         done = {}
     recorded = done.get("maps", {}).get("band_chunks")
     plan = plan_raster(cfg, store, runner.n_workers, band_chunks=recorded)
@@ -292,7 +299,8 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
                 maps.create_map(store, method, levels, chunk=plan.chunk,
                                 attrs={"threshold_m": cfg.raster.threshold_m,
                                        "grid": g.to_dict()})
-            store.mark_task_done(STAGE, "maps", {**g.to_dict(), "band_chunks": plan.band_chunks})
+            store.mark_task_done(STAGE, "maps", {**g.to_dict(), "band_chunks": plan.band_chunks,
+                                                 "pixel_layout": PIXEL_LAYOUT})
         fresh = iter(bins.result())
     except BaseException:
         bins.cancel()

@@ -9,8 +9,10 @@ import pytest
 
 from tasks.frame import AxisFrame
 from tasks.raster import (
+    STRIP,
     MapGrid,
     band_order,
+    band_strips,
     chunk_ids,
     cylindrical_finite,
     group_by_chunk,
@@ -22,6 +24,7 @@ from tasks.raster import (
     rasterize_chunk,
     rasterize_min_abs,
     rasterize_pixels_min_abs,
+    strips_to_block,
 )
 
 GRID = MapGrid(n_theta=37, n_z=23, z_min_m=-1.0, pixel_z_m=0.1)
@@ -405,8 +408,8 @@ def naive_bins(theta, z, diff, grid, band_cols, threshold):
         if r < 0:
             continue
         b = c // band_cols
-        width = min(band_cols, grid.n_theta - b * band_cols)
-        out.append((b, r * width + c - b * band_cols, np.float32(d)))
+        cc = c - b * band_cols  # the band's strips of STRIP columns, each row after row
+        out.append((b, (cc // STRIP) * grid.n_z * STRIP + r * STRIP + cc % STRIP, np.float32(d)))
     return out
 
 
@@ -465,7 +468,8 @@ def test_banded_pixels_rasterise_like_rasterize_min_abs():
         parts, stored = [], 0
         for b in range(order.counts.size):
             c0 = b * band_cols
-            block = np.full((GRID.n_z, min(band_cols, GRID.n_theta - c0)), np.nan, np.float32)
+            width = min(band_cols, GRID.n_theta - c0)
+            block = band_strips(GRID.n_z, width)
             sel = slice(start[b], start[b + 1])
             # in two halves, as from two staged tiles
             half = (start[b] + start[b + 1]) // 2
@@ -473,20 +477,33 @@ def test_banded_pixels_rasterise_like_rasterize_min_abs():
                                                d[start[b]:half], block)
             stored += rasterize_pixels_min_abs(order.pixel[half:sel.stop],
                                                d[half:sel.stop], block)
-            parts.append(block)
+            parts.append(strips_to_block(block, width))
         assert stored == kept == n_whole
         assert np.concatenate(parts, axis=1).tobytes() == whole.tobytes()
 
 
+def test_band_strips_hold_the_block_column_strip_by_column_strip():
+    rng = np.random.default_rng(2)
+    for width in (1, STRIP - 1, STRIP, 2 * STRIP + 3):
+        block = rng.normal(size=(7, width)).astype(np.float32)
+        strips = band_strips(7, width)
+        assert strips.shape == (-(-width // STRIP), 7, STRIP) and np.isnan(strips).all()
+        for r in range(7):
+            for c in range(width):
+                strips[c // STRIP, r, c % STRIP] = block[r, c]
+        back = strips_to_block(strips, width)
+        assert back.flags.c_contiguous and back.tobytes() == block.tobytes()
+
+
 def test_banded_raster_validates():
     order, d, _ = banded(np.array([0.1]), np.array([0.0]), np.array([0.01]), 10)
-    block = np.full((GRID.n_z, 10), np.nan, np.float32)
+    block = band_strips(GRID.n_z, 10)
     with pytest.raises(ValueError, match="outside the block"):
-        rasterize_pixels_min_abs(np.array([GRID.n_z * 10], np.int32), d, block)
+        rasterize_pixels_min_abs(np.array([block.size], np.int32), d, block)
     with pytest.raises(ValueError, match="int32"):
         rasterize_pixels_min_abs(order.pixel.astype(np.int64), d, block)
     with pytest.raises(ValueError, match="C-contiguous"):
-        rasterize_pixels_min_abs(order.pixel, d, block[:, ::2])
+        rasterize_pixels_min_abs(order.pixel, d, block[:, :, ::2])
     with pytest.raises(ValueError, match="band_cols"):
         band_order(np.zeros(1), np.zeros(1), grid=GRID, band_cols=0)
     with pytest.raises(ValueError, match="threshold_m"):

@@ -630,12 +630,18 @@ def _band_order(theta, z, n_theta, n_z, z_min_m, rows_per_m, cols_per_rad, band_
                 band, pix, counts):  # pragma: no cover - compiled
     """band[i], pix[i] of every point (band -1 when off the map); counts per band."""
     n_bands = counts.shape[0]
+    # bands are whole chunks of a power of two columns: a shift, not a 64-bit division by a
+    # number the compiler cannot see, which was half of this loop (17.5 -> 8.5 ns a point)
+    shift = 0
+    while (1 << shift) < band_cols:
+        shift += 1
+    pow2 = (1 << shift) == band_cols
     for i in range(theta.shape[0]):
         r, c = _pixel_of(theta[i], z[i], n_theta, n_z, z_min_m, rows_per_m, cols_per_rad)
         if r < 0:
             band[i] = -1
             continue
-        b = c // band_cols
+        b = (c >> shift) if pow2 else c // band_cols
         cc = c - b * band_cols
         band[i] = b
         pix[i] = (cc // STRIP) * (n_z * STRIP) + r * STRIP + cc % STRIP

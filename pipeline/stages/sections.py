@@ -132,7 +132,6 @@ class Piece:
     scan: int
 
 
-
 #: the columns of a :class:`Pieces` table
 KEY, SRC, N, DST, PLANE, SCAN = range(6)
 
@@ -220,8 +219,8 @@ def layout(results: list[TileResult], jobs: list[TileJob]) -> tuple[int, np.ndar
 
 def split_pieces(pieces: Pieces | Sequence[Piece], chunk_points: int,
                  n_points: int) -> list[tuple[int, Pieces]]:
-    """Assign pieces to output chunks (a piece crossing a chunk border is split), each
-    chunk's in the order of ``pieces``."""
+    """Assign pieces to output chunks (a piece crossing a chunk border is split, an empty one
+    dropped), each chunk's in the order of ``pieces``."""
     pieces = Pieces.of(pieces)
     t = pieces.table[pieces.table[:, N] > 0]
     starts = list(range(0, max(n_points, 0), chunk_points))

@@ -261,8 +261,11 @@ def gather_rows(store: FurnaceStore, pieces: Pieces | Sequence[Piece], start: in
     xyz = np.empty((n, 3), dtype=POINT_DTYPE)
     # one read per staged tile: its pieces in these rows are consecutive planes, so they lie
     # in one short range of its plane-sorted arrays
-    for k in dict.fromkeys(t[:, KEY].tolist()):
-        mine = t[t[:, KEY] == k]
+    # the pieces grouped by tile once (a pass over every piece per tile was quadratic)
+    t = t[np.argsort(t[:, KEY], kind="stable")]
+    bounds = np.flatnonzero(np.diff(t[:, KEY])) + 1
+    for mine in np.split(t, bounds) if len(t) else []:
+        k = int(mine[0, KEY])
         lo = int(mine[:, SRC].min())
         hi = int((mine[:, SRC] + mine[:, N]).max())
         key = pieces.keys[k]

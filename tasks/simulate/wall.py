@@ -349,6 +349,26 @@ def patch_masks(theta_rad: np.ndarray, z_m: np.ndarray,
     return index, core
 
 
+def _distorted_walls(segments: Sequence[Segment], distortion: Distortion, theta: np.ndarray,
+                     z: np.ndarray, ht: float, hz: float) -> tuple[np.ndarray, ...]:
+    """R(z) + distortion_radius at (theta, z), (theta +- ht, z) and (theta, z +- hz), for a grid
+    ``theta`` of shape (m, n) and its column heights ``z`` of shape (n,): equal bit for bit to
+    :func:`distortion_radius` and :func:`~tasks.profile.profile_radius` on the broadcast grids,
+    with each sine of theta taken once and each of z once a column."""
+    thetas = (theta, theta + ht, theta - ht)
+    heights = (z, z + hz, z - hz)
+    radii = [profile_radius(segments, h)[0][None, :] for h in heights]
+    sums = [np.zeros(theta.shape) for _ in range(5)]
+    for t in distortion.terms:
+        kz = 2.0 * np.pi / t.wavelength_z_m
+        s_t = [t.amplitude_m * np.sin(t.waves_theta * th + t.phase_theta_rad) for th in thetas]
+        s_z = [np.sin(kz * (h - distortion.z_origin_m) + t.phase_z_rad)[None, :] for h in heights]
+        # (theta, z), (theta + ht, z), (theta - ht, z), (theta, z + hz), (theta, z - hz)
+        for out, (i, j) in zip(sums, ((0, 0), (1, 0), (2, 0), (0, 1), (0, 2)), strict=True):
+            out += s_t[i] * s_z[j]
+    return tuple(radii[j] + out for out, j in zip(sums, (0, 0, 0, 1, 2), strict=True))
+
+
 def patch_area_volume(patch: Patch, segments: Sequence[Segment], min_depth_m: float = 0.0,
                       distortion: Distortion | None = None) -> tuple[float, float]:
     """Area (m^2) and volume (m^3) of a patch on the undeteriorated wall, integrated numerically
@@ -378,16 +398,13 @@ def patch_area_volume(patch: Patch, segments: Sequence[Segment], min_depth_m: fl
         element = factor
     else:
         theta = patch.theta_rad + (hw * g)[:, None] / radius[None, :]
-        zz = np.broadcast_to(z[None, :], theta.shape)
-
-        def wall(t: np.ndarray, h: np.ndarray) -> np.ndarray:
-            return profile_radius(segments, h.ravel())[0].reshape(h.shape) + distortion_radius(
-                t, h, distortion)
-
         ht, hz = 1e-5, 1e-4
-        wv = wall(theta, zz)
-        w_t = (wall(theta + ht, zz) - wall(theta - ht, zz)) / (2 * ht)
-        w_z = (wall(theta, zz + hz) - wall(theta, zz - hz)) / (2 * hz)
+        # W and its central differences in theta and z. The z factors of the distortion's terms
+        # and R(z) depend on the column only: taken on the n heights and broadcast (the same
+        # values, bit for bit, as on the whole grid, at a fifth of the sines)
+        wv, w_tp, w_tm, w_zp, w_zm = _distorted_walls(segments, distortion, theta, z, ht, hz)
+        w_t = (w_tp - w_tm) / (2 * ht)
+        w_z = (w_zp - w_zm) / (2 * hz)
         factor = np.sqrt(1.0 + w_z**2 + (w_t / wv) ** 2)
         element = wv / radius[None, :] * factor
     depth = w * patch.depth_m / factor

@@ -26,6 +26,7 @@ from tasks.simulate import (
     wall_radius,
     wall_radius_jit,
 )
+from tasks.simulate.wall import _distorted_walls
 
 FURNACE_POINTS = 200_000
 MISS_KIND, WALL, FLOOR, PIPE, PLATFORM = (
@@ -221,6 +222,26 @@ def test_patch_area_volume_past_the_repair_depth():
     area, volume = patch_area_volume(patch, segs, 0.05, dist)
     assert area == pytest.approx(np.mean((dn >= 0.05) * element) * box, rel=0.01)
     assert volume == pytest.approx(np.mean(dn * (dn >= 0.05) * element) * box, rel=0.01)
+
+
+def test_distorted_walls_equal_the_numpy_wall_on_the_whole_grid():
+    """The integration's walls (sines of z once a column) against R(z) + distortion_radius on
+    the broadcast grids, bit for bit, on a profile of three segments and three terms."""
+    segs = segments_from_dicts([
+        {"type": "cylinder", "z_min": 0.0, "z_max": 1.0, "radius": 5.0},
+        {"type": "cone", "z_min": 1.0, "z_max": 2.0, "radius_bottom": 5.0, "radius_top": 6.0},
+        {"type": "cylinder", "z_min": 2.0, "z_max": 3.0, "radius": 6.0}])
+    dist = Distortion((DistortionTerm(0.3, 3, 0.4, 2.0, 0.2), DistortionTerm(0.05, 7, 1.1, 0.7, 2.0),
+                       DistortionTerm(-0.02, 0, 0.0, 5.0, 0.3)), z_origin_m=0.4)
+    z = np.linspace(0.5, 2.5, 37)
+    theta = 1.0 + np.linspace(-0.3, 0.3, 23)[:, None] / profile_radius(segs, z)[0][None, :]
+    ht, hz = 1e-5, 1e-4
+    walls = _distorted_walls(segs, dist, theta, z, ht, hz)
+    zz = np.broadcast_to(z[None, :], theta.shape)
+    for got, (t, h) in zip(walls, ((theta, zz), (theta + ht, zz), (theta - ht, zz), (theta, zz + hz),
+                                   (theta, zz - hz)), strict=True):
+        want = profile_radius(segs, h.ravel())[0].reshape(h.shape) + distortion_radius(t, h, dist)
+        assert np.array_equal(got, want)
 
 
 def test_paper_determinism_and_seed():

@@ -309,6 +309,9 @@ class BandLabels(NamedTuple):
     holes: np.ndarray       # int32 4-connected components of the other NaN pixels, 1..n_holes
     n_holes: int
     hole_bad: np.ndarray    # (n_holes + 1,) bool: touches the top/bottom row or a healthy pixel
+    #: (n_z,) uint8, 0 on rows without a footprint pixel or a hole pixel of a good hole (the
+    #: rows past which the footprint and hole passes need not look); None: every row may hold one
+    rows: np.ndarray | None = None
 
 
 _EIGHT = np.ones((3, 3), dtype=bool)
@@ -354,7 +357,8 @@ def label_band(block: np.ndarray, *, halo: int, sign: int, min_depth_m: float,
         # nothing past the depth: no component, so no hole can belong to one
         zeros = np.zeros(shape, dtype=np.int32)
         return BandLabels(zeros, 0, np.zeros(shape, dtype=np.bool_),
-                          np.zeros(shape, dtype=np.bool_), zeros, 0, np.ones(1, dtype=np.bool_))
+                          np.zeros(shape, dtype=np.bool_), zeros, 0, np.ones(1, dtype=np.bool_),
+                          np.zeros(shape[0], dtype=np.uint8))
     observed = np.empty(shape, dtype=np.bool_)
     filled = np.empty(shape, dtype=np.bool_)
     bridged = np.empty(shape, dtype=np.bool_)
@@ -388,7 +392,10 @@ def label_band(block: np.ndarray, *, halo: int, sign: int, min_depth_m: float,
     bad = np.ones(count + 2, dtype=np.bool_)
     n_holes = int(_label_holes(unfilled, candidate, count, holes, bad))
     del unfilled, candidate
-    return BandLabels(labels, n, observed, filled, holes, n_holes, bad[:n_holes + 1].copy())
+    # a row without footprint pixels that is not unfilled from border to border has no
+    # candidate (need = 0): its only hole labels are the bad one of the border columns
+    return BandLabels(labels, n, observed, filled, holes, n_holes, bad[:n_holes + 1].copy(),
+                      need)
 
 
 def active_row_runs(mask: np.ndarray, gap_px: int) -> list[tuple[int, int]]:
@@ -445,13 +452,18 @@ def _classify_rows(block: np.ndarray, mask: np.ndarray, gap_px: int, halo: int,
               bridged, unfilled)
 
 
+def _active_rows(bl: BandLabels) -> np.ndarray:
+    return np.ones(bl.labels.shape[0], dtype=np.uint8) if bl.rows is None else bl.rows
+
+
 def _hole_neighbours(bl: BandLabels) -> np.ndarray:
     """(k, 2) unique (hole, component) pairs: a candidate hole pixel 4-next to a footprint pixel
     of the component, inside the band."""
-    count = _hole_pairs(bl.holes, bl.labels, bl.observed, bl.filled, bl.hole_bad,
+    rows = _active_rows(bl)
+    count = _hole_pairs(bl.holes, bl.labels, bl.observed, bl.filled, bl.hole_bad, rows,
                         np.empty(0, dtype=np.int64), bl.n + 1)
     codes = np.empty(count, dtype=np.int64)
-    _hole_pairs(bl.holes, bl.labels, bl.observed, bl.filled, bl.hole_bad, codes, bl.n + 1)
+    _hole_pairs(bl.holes, bl.labels, bl.observed, bl.filled, bl.hole_bad, rows, codes, bl.n + 1)
     u = np.unique(codes)
     big = np.int64(bl.n + 1)
     return np.stack([u // big, u % big], axis=1)
@@ -721,12 +733,16 @@ def _label_holes(unfilled, cand, count, holes, bad):  # pragma: no cover - compi
 
 
 @ngjit
-def _hole_pairs(holes, labels, observed, filled, bad, out, big):  # pragma: no cover - compiled
+def _hole_pairs(holes, labels, observed, filled, bad, active, out,
+                big):  # pragma: no cover - compiled
     """Codes hole * big + label of candidate-hole pixels 4-next to footprint pixels (inside the
-    band); returns how many (writes them when ``out`` is large enough)."""
+    band), on the ``active`` rows only; returns how many (writes them when ``out`` is large
+    enough)."""
     h, w = holes.shape
     n = 0
     for r in range(h):
+        if active[r] == 0:
+            continue
         for c in range(w):
             k = holes[r, c]
             if k == 0 or bad[k]:
@@ -740,13 +756,16 @@ def _hole_pairs(holes, labels, observed, filled, bad, out, big):  # pragma: no c
 
 
 @ngjit
-def _select_pixels(labels, observed, filled, holes, target, r0, r1, rows, cols,
+def _select_pixels(labels, observed, filled, holes, target, active, r0, r1, rows, cols,
                    lab):  # pragma: no cover - compiled
-    """Footprint pixels (and owned hole pixels) of rows [r0, r1): row, column and accumulator
-    label; returns how many (writes them when the outputs are large enough)."""
+    """Footprint pixels (and owned hole pixels) of the ``active`` rows of [r0, r1): row,
+    column and accumulator label; returns how many (writes them when the outputs are large
+    enough)."""
     w = labels.shape[1]
     n = 0
     for r in range(r0, r1):
+        if active[r] == 0:
+            continue
         for c in range(w):
             k = labels[r, c]
             if k > 0 and (observed[r, c] or filled[r, c]):
@@ -1083,17 +1102,20 @@ def band_partials(block: np.ndarray, *, col0: int, grid: RegionGrid, rule: Regio
 
     acc = _new_accumulators(n + open_h.size)
     empty = np.empty(0, dtype=np.int64)
+    active = _active_rows(bl)
     for r0 in range(0, grid.n_z, row_block):
         r1 = min(r0 + row_block, grid.n_z)
-        k = _select_pixels(bl.labels, bl.observed, bl.filled, bl.holes, target, r0, r1,
+        if not active[r0:r1].any():
+            continue
+        k = _select_pixels(bl.labels, bl.observed, bl.filled, bl.holes, target, active, r0, r1,
                            empty, empty, empty)
         if k == 0:
             continue
         rows = np.empty(k, dtype=np.int64)
         cc = np.empty(k, dtype=np.int64)
         to = np.empty(k, dtype=np.int64)
-        _select_pixels(bl.labels, bl.observed, bl.filled, bl.holes, target, r0, r1, rows, cc,
-                       to)
+        _select_pixels(bl.labels, bl.observed, bl.filled, bl.holes, target, active, r0, r1, rows,
+                       cc, to)
         theta = (cc + (col0 + 0.5)) * grid.pixel_theta_rad
         z = grid.z_min_m + (rows + 0.5) * grid.pixel_z_m
         radius, d_theta, d_z = evaluate(theta, z)

@@ -24,8 +24,13 @@ whose stage is not listed there is never read as complete.
 
 from __future__ import annotations
 
+import json
 import logging
+import math
+import os
 import posixpath
+import threading
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -140,7 +145,7 @@ def _read_raw(fs: fsspec.AbstractFileSystem, path: str, dtype: np.dtype, first: 
     if count <= 0:
         return np.empty(0, dtype=dtype)
     if _is_local(fs):
-        out = np.fromfile(path, dtype=dtype, count=count, offset=first * dtype.itemsize)
+        out = _pread(path, dtype, first, count)
     else:
         data = fs.cat_file(path, start=first * dtype.itemsize,
                            end=(first + count) * dtype.itemsize)
@@ -149,6 +154,46 @@ def _read_raw(fs: fsspec.AbstractFileSystem, path: str, dtype: np.dtype, first: 
         raise StoreError(f"{path}: staged file holds {out.size} of the {count} items asked for "
                          "(torn or changed)")
     return out
+
+
+def _pread(path: str, dtype: np.dtype, first: int, count: int) -> np.ndarray:
+    """At most ``count`` items from item ``first`` of a local file, read into the array."""
+    out = np.empty(count, dtype=dtype)
+    view = memoryview(out).cast("B")
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        done, pos = 0, first * dtype.itemsize
+        while done < view.nbytes:
+            got = os.preadv(fd, [view[done:]], pos + done)
+            if got == 0:
+                break
+            done += got
+    finally:
+        os.close(fd)
+    return out[:done // dtype.itemsize]
+
+
+#: parsed staged metas by their bytes: a fit or sections task reads the meta of every staged
+#: tile (228 on the 446 M point furnace, ~460 plane counts each), and so every such task did
+#: the same JSON parse again (70 of its 250 us a tile; 113 + 55 tasks)
+_META_CACHE: OrderedDict[bytes, dict[str, Any]] = OrderedDict()
+_META_CACHE_SIZE = 512
+_META_LOCK = threading.Lock()
+
+
+def _parse_meta(raw: bytes) -> dict[str, Any]:
+    """``json.loads(raw)``, shared by every reader of the same bytes (do not change it)."""
+    with _META_LOCK:
+        got = _META_CACHE.get(raw)
+        if got is not None:
+            _META_CACHE.move_to_end(raw)
+            return got
+    got = dict(json.loads(raw))
+    with _META_LOCK:
+        _META_CACHE[raw] = got
+        while len(_META_CACHE) > _META_CACHE_SIZE:
+            _META_CACHE.popitem(last=False)
+    return got
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,6 +224,7 @@ class FurnaceStore:
         self.url = str(url)
         self.root = group
         self.writable = writable
+        self._fs_path: tuple[fsspec.AbstractFileSystem, str] | None = None
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -410,7 +456,9 @@ class FurnaceStore:
     # chunking, codec pipeline and event loop cost 3-5x the bytes' own read and write here.
 
     def _staged_dir(self, key: str) -> tuple[fsspec.AbstractFileSystem, str]:
-        fs, path = _fs_and_path(self.url)
+        if self._fs_path is None:  # resolving the URL took 33 us, a tenth of a staged read
+            self._fs_path = _fs_and_path(self.url)
+        fs, path = self._fs_path
         return fs, posixpath.join(path, "_staging", key)
 
     def write_staged(self, key: str, arrays: Mapping[str, np.ndarray], counts: np.ndarray,
@@ -420,8 +468,6 @@ class FurnaceStore:
         ``attrs`` (JSON-compatible) are kept with the piece (``staged_meta``). Rewriting a key
         first removes its meta, so a piece torn by a kill is never read as complete.
         """
-        import json
-
         fs, folder = self._staged_dir(key)
         counts = np.asarray(counts, dtype=np.int64)
         n = int(counts.sum())
@@ -443,15 +489,22 @@ class FurnaceStore:
         fs.mv(tmp, meta_path)
 
     def staged_meta(self, key: str) -> dict[str, Any] | None:
-        """The meta of a complete staged piece (``counts``, ``arrays``, ``attrs``), else None."""
-        import json
+        """The meta of a complete staged piece (``counts``, ``arrays``, ``attrs``), else None.
 
+        The mapping is shared by the readers of the same meta in this process: read it, do not
+        change it."""
         fs, folder = self._staged_dir(key)
+        path = posixpath.join(folder, "meta.json")
         try:
-            with fs.open(posixpath.join(folder, "meta.json"), "rb") as f:
-                return dict(json.loads(f.read()))
+            if _is_local(fs):
+                with open(path, "rb") as f:
+                    raw = f.read()
+            else:
+                with fs.open(path, "rb") as f:
+                    raw = f.read()
         except FileNotFoundError:
             return None
+        return _parse_meta(raw)
 
     def staged_counts(self, key: str) -> np.ndarray:
         meta = self.staged_meta(key)
@@ -474,7 +527,7 @@ class FurnaceStore:
             shape = tuple(spec["shape"])
             lo, hi = max(0, int(start)), min(int(stop), shape[0])
             rows = max(0, hi - lo)
-            row_items = int(np.prod(shape[1:], dtype=np.int64))
+            row_items = math.prod(shape[1:])
             out[name] = _read_raw(fs, posixpath.join(folder, f"{name}.bin"), dtype,
                                   lo * row_items, rows * row_items).reshape((rows, *shape[1:]))
         return out

@@ -46,6 +46,20 @@ def test_staged_arrays_read_back_by_row_ranges(store):
     assert empty.shape == (0, 3)
 
 
+def test_a_rewritten_staged_piece_reads_back_new(store):
+    """Metas are parsed once per content in a process: a rewrite (same size, other counts and
+    values) must read back as written, through this handle and a fresh one."""
+    key = "sections/s2-t0"
+    for k in range(3):
+        counts = np.array([k, 4 - k], dtype=np.int64)
+        xyz = np.full((4, 3), float(k), dtype=np.float32)
+        store.write_staged(key, {"xyz": xyz}, counts, attrs={"round": k})
+        for handle in (store, FurnaceStore.open(store.url, mode="r")):
+            meta = handle.staged_meta(key)
+            assert meta["counts"] == counts.tolist() and meta["attrs"] == {"round": k}
+            np.testing.assert_array_equal(handle.read_staged(key, ["xyz"], 0, 4)["xyz"], xyz)
+
+
 def test_staged_piece_without_meta_is_not_there(store):
     assert store.staged_meta("sections/s0-t0") is None
     with pytest.raises(StoreError, match="no staged piece"):

@@ -29,15 +29,17 @@ from pipeline.config import JobConfig
 from pipeline.runner import Runner
 from pipeline.stages.sections import Pieces, Writes, gather_rows
 from storage.errors import FurnaceError
-from storage.store import FurnaceStore, from_stored
+from storage.store import FurnaceStore, SectionLayout, from_stored
 from tasks.axis import fit_axis
 from tasks.circles import fit_circles
 from tasks.frame import AxisFrame
 from tasks.profile import Segment, segments_from_dicts
 from tasks.surfaces import surface_class
 
-#: section points a fit task reads at most (whole planes)
-GROUP_POINTS = 500_000
+#: section points a fit task reads at most (whole planes). A staged task reads a range of
+#: every staged tile (228 at 446 M points), ~60 us a tile whatever its size: groups of 500 000
+#: points made 113 tasks there, and ~1.5 of their ~10 s were those reads
+GROUP_POINTS = 1_000_000
 #: section points the surface fits see at most (a deterministic stride over all of them)
 SAMPLE_POINTS = 1_200_000
 #: threads that fit the methods on the client, and the order they are started in (slowest
@@ -73,8 +75,8 @@ def plane_groups(offsets: np.ndarray, target_points: int = GROUP_POINTS,
     return groups
 
 
-def circles_task(group: PlaneGroup, store_url: str, params: dict[str, Any], seed: int,
-                 stride: int) -> tuple[Any, np.ndarray]:
+def circles_task(group: PlaneGroup, store_url: str, lay: SectionLayout, params: dict[str, Any],
+                 seed: int, stride: int) -> tuple[Any, np.ndarray]:
     """Fit the group's plane circles; also return every ``stride``-th section point (by global
     index, world coordinates), the sample every surface fit sees, so the sections
     are read once for both."""
@@ -83,25 +85,25 @@ def circles_task(group: PlaneGroup, store_url: str, params: dict[str, Any], seed
     # metres and copying out x, y took 0.23 of the 1.43 s of the 20 M point furnace's circle
     # tasks, one process); each plane is fitted relative to its own mean point
     offsets, origin = store.read_section_offsets(group.start, group.stop)
-    return _fit_group(group, store, offsets, origin, params, seed, stride)
+    return _fit_group(group, lay, offsets, origin, params, seed, stride)
 
 
-def circles_task_staged(item: tuple[PlaneGroup, Pieces], store_url: str,
-                        params: dict[str, Any], seed: int,
+def circles_task_staged(item: tuple[PlaneGroup, Pieces], store_url: str, lay: SectionLayout,
+                        origin: tuple[float, ...], params: dict[str, Any], seed: int,
                         stride: int) -> tuple[Any, np.ndarray]:
     """:func:`circles_task` on the group's rows gathered from the sections stage's staged
-    tiles while that stage writes them (the same float32 offsets, so the same fits)."""
+    tiles while that stage writes them (the same float32 offsets, so the same fits);
+    ``origin`` is the sections' (``FurnaceStore.section_origin``)."""
     group, pieces = item
     store = FurnaceStore.open(store_url)
-    origin = store.section_origin()
     offsets = gather_rows(store, pieces, group.start, group.stop - group.start, origin)
-    return _fit_group(group, store, offsets, origin, params, seed, stride)
+    return _fit_group(group, lay, offsets, origin, params, seed, stride)
 
 
-def _fit_group(group: PlaneGroup, store: FurnaceStore, offsets: np.ndarray,
+def _fit_group(group: PlaneGroup, lay: SectionLayout, offsets: np.ndarray,
                origin: tuple[float, ...], params: dict[str, Any], seed: int,
                stride: int) -> tuple[Any, np.ndarray]:
-    lay = store.section_layout()
+    # the layout comes from the driver (read in every task, a Zarr read of its offsets took 5-7 ms)
     local = lay.offsets[group.p0:group.p1 + 1] - group.start
     z = lay.plane_z()[group.p0:group.p1]
     fits = fit_circles(offsets, local, z, seed=seed, origin=origin[:2],
@@ -143,12 +145,13 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
               "min_inlier_fraction": c.min_inlier_fraction}
     stride = max(1, math.ceil(lay.n_points / SAMPLE_POINTS))
     if staged is None:
-        circles = runner.submit("circles", circles_task, groups, store.url, params, cfg.seed,
-                                stride)
+        circles = runner.submit("circles", circles_task, groups, store.url, lay, params,
+                                cfg.seed, stride)
     else:
         circles = runner.submit("circles", circles_task_staged,
                                 [(g, staged.pieces_of(g.start, g.stop)) for g in groups],
-                                store.url, params, cfg.seed, stride)
+                                store.url, lay, store.section_origin(), params, cfg.seed,
+                                stride)
     try:
         if staged is not None:
             staged.start()

@@ -157,7 +157,10 @@ def _read_raw(fs: fsspec.AbstractFileSystem, path: str, dtype: np.dtype, first: 
 
 
 def _pread(path: str, dtype: np.dtype, first: int, count: int) -> np.ndarray:
-    """At most ``count`` items from item ``first`` of a local file, read into the array."""
+    """At most ``count`` items from item ``first`` of a local file, read into the array
+    (``np.fromfile`` where the OS has no ``preadv``)."""
+    if not hasattr(os, "preadv"):
+        return np.fromfile(path, dtype=dtype, count=count, offset=first * dtype.itemsize)
     out = np.empty(count, dtype=dtype)
     view = memoryview(out).cast("B")
     fd = os.open(path, os.O_RDONLY)
@@ -175,9 +178,11 @@ def _pread(path: str, dtype: np.dtype, first: int, count: int) -> np.ndarray:
 
 #: parsed staged metas by their bytes: a fit or sections task reads the meta of every staged
 #: tile (228 on the 446 M point furnace, ~460 plane counts each), and so every such task did
-#: the same JSON parse again (70 of its 250 us a tile; 113 + 55 tasks)
+#: the same JSON parse again (70 of its 250 us a tile, for ~110 tasks). A job with more tiles
+#: than the cache holds reads them in the same order each task and so misses every time: as
+#: slow as without the cache, never wrong
 _META_CACHE: OrderedDict[bytes, dict[str, Any]] = OrderedDict()
-_META_CACHE_SIZE = 512
+_META_CACHE_SIZE = 2048
 _META_LOCK = threading.Lock()
 
 
@@ -456,7 +461,9 @@ class FurnaceStore:
     # chunking, codec pipeline and event loop cost 3-5x the bytes' own read and write here.
 
     def _staged_dir(self, key: str) -> tuple[fsspec.AbstractFileSystem, str]:
-        if self._fs_path is None:  # resolving the URL took 33 us, a tenth of a staged read
+        # resolving the URL took 33 us, a tenth of a staged read; a handle is one task's (a
+        # file system without fsspec's per-thread instances would be shared by its threads)
+        if self._fs_path is None:
             self._fs_path = _fs_and_path(self.url)
         fs, path = self._fs_path
         return fs, posixpath.join(path, "_staging", key)

@@ -309,8 +309,9 @@ class BandLabels(NamedTuple):
     holes: np.ndarray       # int32 4-connected components of the other NaN pixels, 1..n_holes
     n_holes: int
     hole_bad: np.ndarray    # (n_holes + 1,) bool: touches the top/bottom row or a healthy pixel
-    #: (n_z,) uint8, 0 on rows without a footprint pixel or a hole pixel of a good hole (the
-    #: rows past which the footprint and hole passes need not look); None: every row may hold one
+    #: (n_z,) uint8: 0 only on rows that hold neither a footprint pixel nor a pixel of a good
+    #: hole, which the footprint and hole passes may skip (a nonzero row may hold neither);
+    #: None: every row is scanned
     rows: np.ndarray | None = None
 
 

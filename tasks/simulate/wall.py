@@ -401,7 +401,7 @@ def patch_area_volume(patch: Patch, segments: Sequence[Segment], min_depth_m: fl
         ht, hz = 1e-5, 1e-4
         # W and its central differences in theta and z. The z factors of the distortion's terms
         # and R(z) depend on the column only: taken on the n heights and broadcast (the same
-        # values, bit for bit, as on the whole grid, at a fifth of the sines)
+        # values, bit for bit, as on the whole grid, with 3 sines a term a cell, not 10)
         wv, w_tp, w_tm, w_zp, w_zm = _distorted_walls(segments, distortion, theta, z, ht, hz)
         w_t = (w_tp - w_tm) / (2 * ht)
         w_z = (w_zp - w_zm) / (2 * hz)

@@ -3,6 +3,7 @@ reference, and band-split merges against labelling the whole map at once."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 
@@ -568,6 +569,52 @@ def test_sparse_rows_match_the_naive_reference(seed):
     for band_cols in (None, int(rng.integers(1, n_theta))):
         got = regions_of_map(d, grid, rule, wavy, band_cols=band_cols)
         assert_same_regions(got, want)
+
+
+def _same(a, b, name=""):
+    """Equal BandPartials (or their fields), arrays element for element."""
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        assert type(a) is type(b), name
+        for f in dataclasses.fields(a):
+            _same(getattr(a, f.name), getattr(b, f.name), f"{name}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    elif isinstance(a, tuple) and not hasattr(a, "_fields"):
+        assert len(a) == len(b), name
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, f"{name}[{i}]")
+    elif hasattr(a, "_fields"):
+        for f in a._fields:
+            _same(getattr(a, f), getattr(b, f), f"{name}.{f}")
+    else:
+        assert a == b, name
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_skipped_rows_change_no_partial(monkeypatch, seed):
+    """The footprint and hole passes skip the rows ``label_band`` flags as holding neither;
+    with every row scanned (``rows=None``) each band's partials must be the same."""
+    import tasks.regions as regions_mod
+
+    rng = np.random.default_rng(100 + seed)
+    n_z, n_theta = int(rng.integers(56, 72)), int(rng.integers(16, 30))
+    grid = make_grid(n_z, n_theta, pixel_z_m=0.05)
+    d = sparse_map(seed, n_z, n_theta)
+    rule = RegionRule(0.05, int(rng.integers(1, 3)), 0.0)
+    width = int(rng.integers(3, n_theta))
+    blocks = [(c0, d[:, halo_columns(c0, c1, rule.halo, n_theta)])
+              for c0, c1 in band_layout(n_theta, width)]
+    fast = [band_partials(b, col0=c0, grid=grid, rule=rule, kind=k, evaluate=wavy)
+            for c0, b in blocks for k in KINDS]
+    skipped = [label_band(b, halo=rule.halo, sign=s, min_depth_m=0.05, gap_px=rule.gap_px).rows
+               for _c0, b in blocks for s in KINDS.values()]
+    assert any((r == 0).any() for r in skipped), "no row is skipped"
+    real = regions_mod.label_band
+    monkeypatch.setattr(regions_mod, "label_band", lambda *a, **k: real(*a, **k)._replace(rows=None))
+    slow = [band_partials(b, col0=c0, grid=grid, rule=rule, kind=k, evaluate=wavy)
+            for c0, b in blocks for k in KINDS]
+    for got, want in zip(fast, slow, strict=True):
+        _same(got, want)
 
 
 @pytest.mark.parametrize("gap_px", [1, 2, 3])

@@ -245,10 +245,18 @@ def distortion_radius(theta_rad: np.ndarray, z_m: np.ndarray, distortion: Distor
     theta, z = np.broadcast_arrays(np.asarray(theta_rad, np.float64), np.asarray(z_m, np.float64))
     out = np.zeros(theta.shape)
     for t in distortion.terms:
-        kz = 2.0 * np.pi / t.wavelength_z_m
-        out += (t.amplitude_m * np.sin(t.waves_theta * theta + t.phase_theta_rad)
-                * np.sin(kz * (z - distortion.z_origin_m) + t.phase_z_rad))
+        out += _theta_factor(t, theta) * _z_factor(t, z, distortion.z_origin_m)
     return out
+
+
+def _theta_factor(t: DistortionTerm, theta: np.ndarray) -> np.ndarray:
+    """A term's amplitude times its sine in theta."""
+    return t.amplitude_m * np.sin(t.waves_theta * theta + t.phase_theta_rad)
+
+
+def _z_factor(t: DistortionTerm, z: np.ndarray, z_origin_m: float) -> np.ndarray:
+    """A term's sine in z."""
+    return np.sin(2.0 * np.pi / t.wavelength_z_m * (z - z_origin_m) + t.phase_z_rad)
 
 
 def deterioration_radius(theta_rad: np.ndarray, z_m: np.ndarray, model: WallModel) -> np.ndarray:
@@ -360,9 +368,8 @@ def _distorted_walls(segments: Sequence[Segment], distortion: Distortion, theta:
     radii = [profile_radius(segments, h)[0][None, :] for h in heights]
     sums = [np.zeros(theta.shape) for _ in range(5)]
     for t in distortion.terms:
-        kz = 2.0 * np.pi / t.wavelength_z_m
-        s_t = [t.amplitude_m * np.sin(t.waves_theta * th + t.phase_theta_rad) for th in thetas]
-        s_z = [np.sin(kz * (h - distortion.z_origin_m) + t.phase_z_rad)[None, :] for h in heights]
+        s_t = [_theta_factor(t, th) for th in thetas]
+        s_z = [_z_factor(t, h, distortion.z_origin_m)[None, :] for h in heights]
         # (theta, z), (theta + ht, z), (theta - ht, z), (theta, z + hz), (theta, z - hz)
         for out, (i, j) in zip(sums, ((0, 0), (1, 0), (2, 0), (0, 1), (0, 2)), strict=True):
             out += s_t[i] * s_z[j]

@@ -11,6 +11,11 @@ peak RSS of every worker. Results go to ``benchmarks/results/run-<methods>-<N>M.
 latest run's numbers at the top level, and under ``by_workers`` the latest run of each worker
 count (with its date), from which ``speedup_1_to_2`` is taken when both are there.
 
+Beside the runs, before and after, ``machine_gauge`` records how fast the machine is at that
+time (``common.machine_gauge``: one thread parsing fixed PTX text, ns a line, and the cost of a
+fresh page of memory): the same code ran 2-3x slower in some hours of the benchmarks' VM than
+in others, so two runs' figures compare only where their gauges agree.
+
 Every repeat's time is kept (``run_s_each``): the first repeat also pays the workers' first
 imports and numba cache loads (about 1-3 s), which the median of two repeats halves. With
 ``--cold`` the PTX files are dropped from the page cache before every run (as scans just copied
@@ -43,6 +48,7 @@ from common import (  # noqa: E402
     WORK,
     clear_store,
     drop_from_page_cache,
+    machine_gauge,
     median,
     simulated,
     worker_peak_rss_mb,
@@ -94,6 +100,7 @@ def main() -> None:
     totals: list[float] = []
     stage_times: list[dict[str, float]] = []
     stats: dict = {}
+    gauge_before = machine_gauge()
     with Runner(None, workers=args.workers) as runner:
         for _ in range(args.repeats):
             clear_store(cfg.store)
@@ -106,6 +113,7 @@ def main() -> None:
             stats = summary.stats
         rss = worker_peak_rss_mb(runner.client)
     cc = None if args.no_cloudcompare else cloudcompare_load(files)
+    gauge_after = machine_gauge()
     grid = stats["grid_points"]
     whole = median(totals)
     row = {
@@ -125,6 +133,9 @@ def main() -> None:
         "run_over_cloudcompare_load": None if cc is None else round(whole / cc, 3),
         "repeats": args.repeats,
         "ptx_cold": args.cold,
+        # the machine's speed beside the runs (common.machine_gauge): figures of two runs
+        # compare only where these agree
+        "machine_gauge": {"before": gauge_before, "after": gauge_after},
     }
     print(row, file=sys.stderr)
     name = f"run-{args.methods.replace(',', '+')}-{points // 1_000_000}M"
@@ -154,6 +165,7 @@ def each_method(args: argparse.Namespace) -> None:
     base = dataclasses.replace(base, store=str(WORK / f"run-{points // 1_000_000}M.zarr"))
     times: dict[str, list[float]] = {m: [] for m in methods}
     stages: dict[str, list[dict[str, float]]] = {m: [] for m in methods}
+    gauge_before = machine_gauge()
     with Runner(None, workers=args.workers) as runner:
         for round_ in range(args.repeats + 1):   # round 0 warms the workers up, not counted
             for m in methods:
@@ -167,6 +179,7 @@ def each_method(args: argparse.Namespace) -> None:
     nominal = median(times["nominal"])
     row = {
         "points": points, "workers": args.workers, "repeats": args.repeats,
+        "machine_gauge": {"before": gauge_before, "after": machine_gauge()},
         "methods": {m: {"run_s_median": round(median(times[m]), 3),
                         "run_s_each": [round(t, 3) for t in times[m]],
                         "over_nominal": round(median(times[m]) / nominal, 3),

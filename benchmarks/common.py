@@ -64,6 +64,53 @@ def machine() -> dict[str, Any]:
             "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
+#: lines of the gauge's PTX text (about 7.6 MB of it)
+GAUGE_LINES = 200_000
+#: fresh pages the gauge touches (MiB)
+GAUGE_FRESH_MIB = 128
+
+
+def machine_gauge(repeats: int = 5) -> dict[str, float]:
+    """How fast this machine is now, on the two costs that move most with the hour on the
+    benchmarks' VM (the same code ran 2-3x slower in some hours than in others): one thread
+    parsing a fixed buffer of PTX point lines with the ingest kernel (ns a line, median of
+    ``repeats``; the parse is a quarter of a run's worker time), and first touches of memory
+    the process has not used before (us a 4 KiB page: the stores' writes take fresh pages of
+    page cache). A run's figures compare with another's in the light of these, taken beside
+    each; the workload is fixed, so the numbers move with the machine alone."""
+    import mmap
+
+    import numpy as np
+
+    from tasks.textparse import parse_point_lines
+
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-12.0, 12.0, size=(GAUGE_LINES, 3))
+    inten = rng.uniform(0.0, 1.0, size=GAUGE_LINES)
+    text = "".join(f"{x:.6f} {y:.6f} {z:.6f} {i:.6f}\n"
+                   for (x, y, z), i in zip(xyz.tolist(), inten.tolist(), strict=True))
+    buf = np.frombuffer(text.encode(), dtype=np.uint8)
+    eye = np.eye(4)
+    parse_point_lines(buf, GAUGE_LINES, 4, eye)  # compiled or loaded from the cache first
+    per_line = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        parse_point_lines(buf, GAUGE_LINES, 4, eye)
+        per_line.append((time.perf_counter() - t0) / GAUGE_LINES * 1e9)
+    n = GAUGE_FRESH_MIB << 20
+    touch = []
+    for _ in range(repeats):
+        m = mmap.mmap(-1, n)  # anonymous: pages the process has never had
+        view = np.frombuffer(m, dtype=np.uint8)
+        t0 = time.perf_counter()
+        view[::mmap.PAGESIZE] = 1
+        touch.append((time.perf_counter() - t0) / (n // mmap.PAGESIZE) * 1e6)
+        del view
+        m.close()
+    return {"parse_ns_per_line_1_thread": round(median(per_line), 1),
+            "fresh_page_us": round(median(touch), 2)}
+
+
 def write_results(name: str, data: dict[str, Any]) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"

@@ -89,7 +89,8 @@ def machine_gauge(repeats: int = 5) -> dict[str, float]:
     inten = rng.uniform(0.0, 1.0, size=GAUGE_LINES)
     text = "".join(f"{x:.6f} {y:.6f} {z:.6f} {i:.6f}\n"
                    for (x, y, z), i in zip(xyz.tolist(), inten.tolist(), strict=True))
-    buf = np.frombuffer(text.encode(), dtype=np.uint8)
+    # writable, as the ingest's buffers are: the kernel's own compiled version, not a read-only one
+    buf = np.frombuffer(bytearray(text.encode()), dtype=np.uint8)
     eye = np.eye(4)
     parse_point_lines(buf, GAUGE_LINES, 4, eye)  # compiled or loaded from the cache first
     per_line = []

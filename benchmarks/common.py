@@ -82,15 +82,16 @@ def machine_gauge(repeats: int = 5) -> dict[str, float]:
 
     import numpy as np
 
-    from tasks.textparse import parse_point_lines
+    from tasks.textparse import format_line_bytes, format_point_lines, parse_point_lines
 
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-12.0, 12.0, size=(GAUGE_LINES, 3))
     inten = rng.uniform(0.0, 1.0, size=GAUGE_LINES)
-    text = "".join(f"{x:.6f} {y:.6f} {z:.6f} {i:.6f}\n"
-                   for (x, y, z), i in zip(xyz.tolist(), inten.tolist(), strict=True))
-    # writable, as the ingest's buffers are: the kernel's own compiled version, not a read-only one
-    buf = np.frombuffer(bytearray(text.encode()), dtype=np.uint8)
+    # the text as the PTX writer makes it (6 decimals), in a writable buffer as the ingest's are
+    out = np.empty(GAUGE_LINES * format_line_bytes(6), dtype=np.uint8)
+    done, nbytes = format_point_lines(xyz, inten, None, 0, 6, False, out)
+    assert done == GAUGE_LINES
+    buf = out[:nbytes]
     eye = np.eye(4)
     parse_point_lines(buf, GAUGE_LINES, 4, eye)  # compiled or loaded from the cache first
     per_line = []

@@ -502,13 +502,10 @@ class FurnaceStore:
         change it."""
         fs, folder = self._staged_dir(key)
         path = posixpath.join(folder, "meta.json")
+        opener = open if _is_local(fs) else fs.open  # a local file past fsspec's layers
         try:
-            if _is_local(fs):
-                with open(path, "rb") as f:
-                    raw = f.read()
-            else:
-                with fs.open(path, "rb") as f:
-                    raw = f.read()
+            with opener(path, "rb") as f:
+                raw = f.read()
         except FileNotFoundError:
             return None
         return _parse_meta(raw)

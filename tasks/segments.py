@@ -75,6 +75,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from tasks._jit import ngjit
 from tasks.profile import Segment
 
 __all__ = ["segment_profile"]
@@ -220,19 +221,42 @@ def _local_noise(z: np.ndarray, r: np.ndarray) -> np.ndarray:
                     c[k] /= zs[k] - zs[m]
         c /= np.sqrt((c * c).sum(axis=0))
         e[1:-2] = np.abs((c * rs).sum(axis=0))
-    sigma = np.empty(n)
-    finite = np.isfinite(e)
-    for i in range(n):
-        lo = np.searchsorted(z, z[i] - _NOISE_WINDOW_M, "left")
-        hi = np.searchsorted(z, z[i] + _NOISE_WINDOW_M, "right")
-        vals = e[lo:hi][finite[lo:hi]]
-        sigma[i] = 1.4826 * np.median(vals) if vals.size >= 3 else np.nan
+    lo = np.searchsorted(z, z - _NOISE_WINDOW_M, "left")
+    hi = np.searchsorted(z, z + _NOISE_WINDOW_M, "right")
+    sigma = 1.4826 * _window_medians(e, lo, hi, 3)
     if not np.any(np.isfinite(sigma)):
         sigma[:] = _SIGMA_FLOOR_M
     else:
         fill = np.nanmedian(sigma)
         sigma = np.where(np.isfinite(sigma), sigma, fill)
     return np.maximum(sigma, _SIGMA_FLOOR_M)
+
+
+@ngjit
+def _window_medians(e, lo, hi, min_count):  # pragma: no cover - compiled
+    """The median of the finite values of ``e[lo[i]:hi[i]]`` for every i; NaN where fewer
+    than ``min_count`` (one numpy median a plane was a sixth of the segmentation's time)."""
+    out = np.empty(lo.size)
+    buf = np.empty(e.size)
+    for i in range(lo.size):
+        m = 0
+        for j in range(lo[i], hi[i]):
+            if np.isfinite(e[j]):
+                buf[m] = e[j]
+                m += 1
+        if m < min_count:
+            out[i] = np.nan
+            continue
+        for j in range(1, m):  # insertion sort: a window holds ~80 values
+            v = buf[j]
+            k = j - 1
+            while k >= 0 and buf[k] > v:
+                buf[k + 1] = buf[k]
+                k -= 1
+            buf[k + 1] = v
+        h = m // 2
+        out[i] = buf[h] if m % 2 else (buf[h - 1] + buf[h]) / 2
+    return out
 
 
 def _spikes(z: np.ndarray, r: np.ndarray, sigma: np.ndarray, tol: float) -> np.ndarray:
@@ -296,20 +320,43 @@ def _fit_const(z: np.ndarray, r: np.ndarray, w: np.ndarray) -> _Fit | None:
 
 
 def _fit_line(z: np.ndarray, r: np.ndarray, w: np.ndarray) -> _Fit | None:
-    m = w > 0
-    if np.count_nonzero(m) < 2:
-        return None
-    sw = w.sum()
-    zm = w @ z / sw
-    rm = w @ r / sw
-    dz = z - zm
-    szz = w @ (dz * dz)
+    ok, c0, c1, sse_w, sse_u, n = _line_kernel(z, r, w)
+    return _Fit("line", (c0, c1), sse_w, sse_u, n) if ok else None
+
+
+@ngjit
+def _line_kernel(z, r, w):  # pragma: no cover - compiled
+    """Weighted least-squares line r = c0 + c1 z over the planes with w > 0 (needs two):
+    (ok, c0, c1, sum w e^2, sum e^2 over w > 0, planes with w > 0). A numpy version's dozen
+    small-array calls were most of the segmentation's time (~1 200 fits a furnace)."""
+    sw = swz = swr = 0.0
+    m = 0
+    for i in range(z.size):
+        sw += w[i]
+        swz += w[i] * z[i]
+        swr += w[i] * r[i]
+        if w[i] > 0:
+            m += 1
+    if m < 2:
+        return False, 0.0, 0.0, 0.0, 0.0, m
+    zm = swz / sw
+    rm = swr / sw
+    szz = szr = 0.0
+    for i in range(z.size):
+        dz = z[i] - zm
+        szz += w[i] * dz * dz
+        szr += w[i] * dz * (r[i] - rm)
     if not szz > 0:
-        return None
-    c1 = float(w @ (dz * (r - rm)) / szz)
-    c0 = float(rm - c1 * zm)
-    e = r - (c0 + c1 * z)
-    return _Fit("line", (c0, c1), float(w @ (e * e)), float(e[m] @ e[m]), int(m.sum()))
+        return False, 0.0, 0.0, 0.0, 0.0, m
+    c1 = szr / szz
+    c0 = rm - c1 * zm
+    sse_w = sse_u = 0.0
+    for i in range(z.size):
+        e = r[i] - (c0 + c1 * z[i])
+        sse_w += w[i] * e * e
+        if w[i] > 0:
+            sse_u += e * e
+    return True, c0, c1, sse_w, sse_u, m
 
 
 def _arc_eval(coef: tuple[float, ...], z: np.ndarray) -> np.ndarray:
@@ -1100,7 +1147,8 @@ def _tangent_fit(z: np.ndarray, r: np.ndarray, w: np.ndarray, zj: float, window:
     if best is None:
         return None
     cost, p = best
-    sol = least_squares(residuals, p, x_scale=np.array([0.01, 0.01, 0.01, 0.1]), method="lm")
+    sol = least_squares(residuals, p, jac=lambda q: _tangent_jacobian(q, z, sw, arc_above, sign),
+                        x_scale=np.array([0.01, 0.01, 0.01, 0.1]), method="lm")
     if sol.success and np.all(np.isfinite(sol.x)) and 2 * sol.cost < cost:
         zt = float(sol.x[2])
         on_arc = z >= zt if arc_above else z < zt
@@ -1114,40 +1162,114 @@ def _tangent_fit(z: np.ndarray, r: np.ndarray, w: np.ndarray, zj: float, window:
     return float(res @ res), zt, (zc, rc, tube, sign), float(e @ e)
 
 
+def _tangent_jacobian(p: np.ndarray, z: np.ndarray, sw: np.ndarray, arc_above: bool,
+                      sign: float) -> np.ndarray:
+    """The Jacobian of :func:`_tangent_fit`'s residuals in p = (c0, c1, zt, tube), shape
+    (planes, 4): the line's planes depend on c0, c1; the arc's on all four through its centre
+    (:func:`_tangent_center`) and its radius. Which side of zt a plane is on is held fixed
+    (scipy's finite differences, four residual evaluations a step, were most of the fit)."""
+    c0, c1, zt, tube = (float(v) for v in p)
+    norm = np.sqrt(1.0 + c1 * c1)
+    zc, _ = _tangent_center(c0, c1, zt, tube, sign)
+    on_arc = z >= zt if arc_above else z < zt
+    u = z - zc
+    q2 = tube * tube - u * u
+    inside = on_arc & (q2 > 0)
+    q = np.sqrt(np.where(inside, q2, 1.0))
+    dm_dzc = np.where(inside, sign * u / q, 0.0)      # d model / d zc on the arc
+    dm_dtube = np.where(inside, sign * tube / q, 0.0)  # d model / d tube, the centre held
+    # d zc and d rc by (c0, c1, zt, tube): zc = zt + s tube c1 / norm, rc = c0 + c1 zt - s tube / norm
+    dzc = np.array([0.0, sign * tube / norm**3, 1.0, sign * c1 / norm])
+    drc = np.array([1.0, zt + sign * tube * c1 / norm**3, c1, -sign / norm])
+    jac = dm_dzc[:, None] * dzc[None, :] + drc[None, :]
+    jac[:, 3] += dm_dtube
+    line = ~on_arc
+    jac[line] = 0.0
+    jac[line, 0] = 1.0
+    jac[line, 1] = z[line]
+    return jac * sw[:, None]
+
+
 def _tangent_tube(z: np.ndarray, r: np.ndarray, w: np.ndarray, line: tuple[float, ...],
                   zt: float, sign: float) -> tuple[float, float] | None:
     """Best tube radius of an arc tangent to ``line`` at zt through (z, r): (tube, sse_w).
 
     The arc covers z (as a function r(z)) for tubes above a closed-form bound; the weighted
     SSE is minimised over log(tube) on two nested grids."""
-    c0, c1 = line
+    ok, tube, cost = _tube_kernel(z, r, w, float(line[0]), float(line[1]), float(zt), float(sign))
+    return (tube, cost) if ok else None
+
+
+@ngjit
+def _tube_costs(z, r, w, zt, g, rt, norm, sign, grid, out):  # pragma: no cover - compiled
+    """Weighted SSE of the tangent arc for every log(tube) of ``grid``, into ``out``."""
+    for k in range(grid.size):
+        tube = np.exp(grid[k])
+        zc = zt + g * tube
+        rc = rt - sign * tube / norm
+        c = 0.0
+        for i in range(z.size):
+            u = z[i] - zc
+            e = rc + sign * np.sqrt(max(tube * tube - u * u, 0.0)) - r[i]
+            c += e * e * w[i]
+        out[k] = c
+
+
+@ngjit
+def _argmin(a):  # pragma: no cover - compiled
+    """numpy.argmin of a 1-D array without NaN (the first of equal minima)."""
+    k = 0
+    for i in range(1, a.size):
+        if a[i] < a[k]:
+            k = i
+    return k
+
+
+@ngjit
+def _linspace(lo, hi, n, out):  # pragma: no cover - compiled
+    """numpy.linspace(lo, hi, n) into ``out`` (the same formula: lo + k step, the end exact)."""
+    step = (hi - lo) / (n - 1)
+    for k in range(n):
+        out[k] = k * step + lo
+    out[n - 1] = hi
+
+
+@ngjit
+def _tube_kernel(z, r, w, c0, c1, zt, sign):  # pragma: no cover - compiled
+    """:func:`_tangent_tube` compiled: (ok, tube, sse_w); a 64-point grid of log(tube) from the
+    bound to a flat arc, then three zooms of 17 points around the best (clipped to the range)."""
     norm = np.sqrt(1.0 + c1 * c1)
     g = (c1 if sign > 0 else -c1) / norm  # zc = zt + g * tube
-    dz = z - zt
-    t_min = max(float(np.max(dz[dz > 0] / (1 + g), initial=0.0)),
-                float(np.max(-dz[dz < 0] / (1 - g), initial=0.0)))
+    t_min = 0.0
+    zlo = zhi = z[0] if z.size else 0.0
+    for i in range(z.size):
+        dz = z[i] - zt
+        if dz > 0:
+            t_min = max(t_min, dz / (1 + g))
+        elif dz < 0:
+            t_min = max(t_min, -dz / (1 - g))
+        zlo = min(zlo, z[i])
+        zhi = max(zhi, z[i])
     if not t_min > 0:
-        return None
+        return False, 0.0, 0.0
     t_min *= 1 + 1e-9
-    t_max = max(1e3 * (1.0 + float(np.ptp(z))), 10 * t_min)
+    t_max = max(1e3 * (1.0 + (zhi - zlo)), 10 * t_min)
     rt = c0 + c1 * zt
-
-    def costs(tubes: np.ndarray) -> np.ndarray:
-        zc = zt + g * tubes
-        rc = rt - sign * tubes / norm
-        u = z[None, :] - zc[:, None]
-        model = rc[:, None] + sign * np.sqrt(np.maximum(tubes[:, None] ** 2 - u * u, 0.0))
-        e = model - r[None, :]
-        return (e * e) @ w
-
     lo, hi = np.log(t_min), np.log(t_max)
-    grid = np.linspace(lo, hi, 64)
-    c = costs(np.exp(grid))
-    k = int(np.argmin(c))
+    grid = np.empty(64)
+    _linspace(lo, hi, 64, grid)
+    c = np.empty(64)
+    _tube_costs(z, r, w, zt, g, rt, norm, sign, grid, c)
+    k = _argmin(c)
     step = grid[1] - grid[0]
+    fine = np.empty(17)
+    cf = np.empty(17)
+    best_t, best_c = grid[k], c[k]
     for _ in range(3):  # zoom in around the best grid point
-        fine = np.clip(np.linspace(grid[k] - step, grid[k] + step, 17), lo, hi)
-        cf = costs(np.exp(fine))
-        kk = int(np.argmin(cf))
-        grid, c, k, step = fine, cf, kk, fine[1] - fine[0]
-    return float(np.exp(grid[k])), float(c[k])
+        _linspace(best_t - step, best_t + step, 17, fine)
+        for j in range(17):
+            fine[j] = min(max(fine[j], lo), hi)
+        _tube_costs(z, r, w, zt, g, rt, norm, sign, fine, cf)
+        kk = _argmin(cf)
+        best_t, best_c, step = fine[kk], cf[kk], fine[1] - fine[0]
+    return True, np.exp(best_t), best_c

@@ -285,3 +285,111 @@ def test_local_noise_matches_the_noise() -> None:
     est = seg._local_noise(z, r)
     np.testing.assert_allclose(np.median(est[z < 7.0]), 0.004, rtol=0.25)
     np.testing.assert_allclose(np.median(est[z > 13.0]), 0.012, rtol=0.25)
+
+
+# ---- the compiled pieces against plain numpy ------------------------------------------------
+
+
+def test_line_fit_matches_weighted_least_squares() -> None:
+    rng = np.random.default_rng(7)
+    z = np.sort(rng.uniform(10.0, 12.0, 41))
+    r = 5.0 + 0.2 * z + rng.normal(0.0, 0.01, z.size)
+    w = rng.uniform(0.5, 2.0, z.size)
+    w[rng.choice(z.size, 9, replace=False)] = 0.0  # planes the fits ignore
+    fit = seg._fit_line(z, r, w)
+    assert fit is not None
+    m = w > 0
+    a = np.stack([np.ones(m.sum()), z[m]], axis=1) * np.sqrt(w[m])[:, None]
+    coef = np.linalg.lstsq(a, r[m] * np.sqrt(w[m]), rcond=None)[0]
+    e = r[m] - (coef[0] + coef[1] * z[m])
+    np.testing.assert_allclose(fit.coef, coef, rtol=1e-9)
+    assert fit.sse_w == pytest.approx(float(w[m] @ (e * e)), rel=1e-9)
+    assert fit.sse_u == pytest.approx(float(e @ e), rel=1e-9)
+    assert fit.n == int(m.sum())
+    # one usable plane, or all at one height: no line
+    assert seg._fit_line(z, r, np.where(np.arange(z.size) == 3, 1.0, 0.0)) is None
+    assert seg._fit_line(np.full(5, 2.0), r[:5], np.ones(5)) is None
+
+
+def _naive_tube_cost(z: np.ndarray, r: np.ndarray, w: np.ndarray, line: tuple[float, float],
+                     zt: float, sign: float, tube: float) -> float:
+    """Weighted SSE of the arc of radius ``tube`` tangent to ``line`` at zt, plane by plane."""
+    zc, rc = seg._tangent_center(line[0], line[1], zt, tube, sign)
+    total = 0.0
+    for zi, ri, wi in zip(z, r, w, strict=True):
+        model = rc + sign * np.sqrt(max(tube * tube - (zi - zc) ** 2, 0.0))
+        total += wi * (model - ri) ** 2
+    return total
+
+
+@pytest.mark.parametrize(("sign", "slope"), [(1.0, 0.0), (-1.0, 0.0), (1.0, 0.25), (-1.0, -0.4)])
+def test_tangent_tube_finds_the_arc(sign: float, slope: float) -> None:
+    rng = np.random.default_rng(8)
+    line, zt, tube = (3.0, slope), 1.0, 0.8
+    zc, rc = seg._tangent_center(*line, zt, tube, sign)
+    z = np.sort(rng.uniform(zt, zt + 0.5, 25))
+    r = rc + sign * np.sqrt(tube * tube - (z - zc) ** 2) + rng.normal(0.0, 0.002, z.size)
+    w = rng.uniform(0.5, 2.0, z.size)
+    got = seg._tangent_tube(z, r, w, line, zt, sign)
+    assert got is not None
+    best_tube, cost = got
+    assert cost == pytest.approx(_naive_tube_cost(z, r, w, line, zt, sign, best_tube), rel=1e-9)
+    # the same search plane by plane: 64 log-spaced tubes from the least that covers the
+    # planes to a flat arc, then three zooms of 17 around the best
+    norm = np.hypot(1.0, slope)
+    g = (slope if sign > 0 else -slope) / norm
+    dz = z - zt
+    t_min = max(max((d / (1 + g) for d in dz if d > 0), default=0.0),
+                max((-d / (1 - g) for d in dz if d < 0), default=0.0)) * (1 + 1e-9)
+    lo, hi = np.log(t_min), np.log(max(1e3 * (1.0 + z[-1] - z[0]), 10 * t_min))
+    grid = np.linspace(lo, hi, 64)
+    k = min(range(64), key=lambda i: _naive_tube_cost(z, r, w, line, zt, sign, np.exp(grid[i])))
+    step = grid[1] - grid[0]
+    for _ in range(3):
+        grid = np.clip(np.linspace(grid[k] - step, grid[k] + step, 17), lo, hi)
+        k = min(range(17),
+                key=lambda i: _naive_tube_cost(z, r, w, line, zt, sign, np.exp(grid[i])))
+        step = grid[1] - grid[0]
+    assert best_tube == pytest.approx(np.exp(grid[k]), rel=1e-12)
+    # and no tube on a fine grid does better than its last step allows (2e-4 in log(tube))
+    brute = [_naive_tube_cost(z, r, w, line, zt, sign, t) for t in np.geomspace(0.3, 5.0, 3000)]
+    assert cost <= min(brute) * (1 + 1e-4)
+    assert best_tube == pytest.approx(tube, rel=0.05)
+    # a plane at the tangent height alone bounds no tube
+    assert seg._tangent_tube(np.array([zt]), np.array([3.0]), np.ones(1), line, zt, sign) is None
+
+
+def test_window_medians_are_numpys() -> None:
+    rng = np.random.default_rng(9)
+    e = rng.normal(0.0, 1.0, 200)
+    e[rng.choice(e.size, 30, replace=False)] = np.nan
+    lo = rng.integers(0, 190, 60)
+    hi = np.minimum(lo + rng.integers(0, 40, 60), e.size)
+    got = seg._window_medians(e, lo, hi, 3)
+    for g, a, b in zip(got, lo, hi, strict=True):
+        vals = e[a:b][np.isfinite(e[a:b])]
+        if vals.size >= 3:
+            assert g == np.median(vals)  # bit for bit, even counts included
+        else:
+            assert np.isnan(g)
+
+
+@pytest.mark.parametrize("arc_above", [True, False])
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_tangent_jacobian_matches_finite_differences(arc_above: bool, sign: float) -> None:
+    from scipy.optimize._numdiff import approx_derivative
+
+    rng = np.random.default_rng(10)
+    z = np.sort(rng.uniform(0.0, 1.0, 30))
+    sw = rng.uniform(0.5, 2.0, z.size)
+    p = np.array([5.0, 0.3, 0.5, 2.0])
+
+    def residuals(q: np.ndarray) -> np.ndarray:
+        c0, c1, zt, tube = q
+        zc, rc = seg._tangent_center(c0, c1, zt, tube, sign)
+        on_arc = z >= zt if arc_above else z < zt
+        return np.where(on_arc, seg._arc_eval((zc, rc, tube, sign), z), c0 + c1 * z) * sw
+
+    jac = seg._tangent_jacobian(p, z, sw, arc_above, sign)
+    np.testing.assert_allclose(jac, approx_derivative(residuals, p, method="3-point"),
+                               atol=1e-7)

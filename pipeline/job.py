@@ -12,6 +12,7 @@ import hashlib
 import json
 import logging
 import platform
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -120,6 +121,11 @@ def run_job(
     # stage, once they are done
     unfinished: list[tuple[str, dict[str, Any], Finishing]] = []
     writes = None  # the sections stage's, when it ran in this call
+    warm = None  # the fit stage's driver code, loading while the workers ingest
+    if runner.distributed and "fit" in wanted and not store.is_complete("fit"):
+        warm = threading.Thread(target=_warm_up_fit, args=(cfg,), name="fit-warm-up",
+                                daemon=True)
+        warm.start()
     try:
         for stage in wanted:
             if store.is_complete(stage):
@@ -147,6 +153,8 @@ def run_job(
             elif stage == "fit":
                 from pipeline.stages import fit as fit_stage
 
+                if warm is not None:
+                    warm.join()  # long done, unless the job is tiny
                 info = fit_stage.run_fit(cfg, store, runner, staged=writes)
             elif stage == "raster":
                 from pipeline.stages import raster as raster_stage
@@ -180,9 +188,19 @@ def run_job(
         for *_, tail in unfinished:
             tail.cancel()
         raise
+    finally:
+        if warm is not None:
+            warm.join()  # a job that stops early leaves no thread behind (at most ~1-2 s)
     store.set_attrs(content_version=uuid.uuid4().hex[:12])
     summary.stats["dask_tasks"] = runner.tasks
     return summary
+
+
+def _warm_up_fit(cfg: JobConfig) -> None:
+    # the stage's module is imported here too, off the thread that starts the ingest
+    from pipeline.stages import fit as fit_stage
+
+    fit_stage.warm_up(cfg)
 
 
 class _Done:

@@ -155,9 +155,9 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
     try:
         if staged is not None:
             staged.start()
-        # imported here, while the circle tasks run, not at the top: the workers import this
-        # module for circles_task, and scipy.optimize (the profile's fits) cost each of them
-        # ~0.4 s of a cold run's circle fits, the driver as much with the workers waiting
+        # imported here, while the circle tasks run (or already by warm_up), not at the top:
+        # the workers import this module for circles_task, and scipy.optimize (the profile's
+        # fits) cost each of them ~0.4 s of a cold run's circle fits
         from tasks.segments import segment_profile
     except BaseException:
         circles.cancel()
@@ -200,3 +200,36 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
         store.write_reference(method, fitted[method])
     return {"planes_fitted": int(ok.sum()), "planes_dropped": int(dropped.size),
             "segments": len(segments), "fit_sample_points": int(theta.size)}
+
+
+def warm_up(cfg: JobConfig) -> None:
+    """Load what the stage runs on the driver: the segmentation's module (scipy.optimize,
+    0.4-2 s to import) and, from numba's cache, the kernels of the map frame, the
+    segmentation and each method's fit, run on a small synthetic furnace wall. The job calls
+    it in a thread while the workers ingest (the driver only waits then): in a fresh process
+    (every ``furnace run``) numba's first kernel alone took 0.45-1.2 s, and all of it came
+    after the circle fits, with the raster pass waiting. Nothing it computes is kept; a
+    failure leaves the loading to the stage itself."""
+    try:
+        from tasks.segments import segment_profile
+
+        # a cylinder of radius 5 m with a fillet curving in above 1.5 m, 2 mm of noise
+        rng = np.random.default_rng(0)
+        zp = np.arange(0.0, 2.3, 0.05)
+        fillet = np.clip(zp - 1.5, 0.0, None)
+        rp = 4.0 + np.sqrt(1.0 - fillet**2) + rng.normal(0.0, 0.002, zp.size)
+        t = np.linspace(-np.pi, np.pi, 64, endpoint=False)
+        xyz = np.stack([np.outer(rp, np.cos(t)), np.outer(rp, np.sin(t)),
+                        np.broadcast_to(zp[:, None], (zp.size, t.size))], axis=-1)
+        frame = AxisFrame.from_arrays(np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        sample = frame.to_cylindrical(xyz.reshape(-1, 3))
+        segments = segment_profile(zp, rp, tolerance_m=cfg.segments.tolerance_m,
+                                   min_length_m=cfg.segments.min_length_m)
+        segs = segments_from_dicts([s.to_dict() for s in segments])
+    except Exception:  # noqa: BLE001 - only a warm-up: the stage loads (and reports) itself
+        return
+    for method in cfg.methods:
+        try:
+            fit_reference(method, sample, segs, cfg.surfaces)
+        except Exception:  # noqa: BLE001 - as above
+            continue

@@ -115,3 +115,30 @@ def test_circles_from_the_staged_tiles_are_those_from_the_sections_arrays(paper_
     again = store.reopen()
     assert {k: json.dumps(again.attrs[k], sort_keys=True) for k in fresh} == fresh
     assert references(again) == refs
+
+
+def test_warm_up_loads_every_kernel_the_driver_fits_with(tmp_path):
+    """In a fresh process, the warm-up leaves compiled (loaded) the kernels of the map frame,
+    the segmentation's tangent fits and every method's fit, and imported the segmentation:
+    what the stage's driver part would otherwise load after the circle fits."""
+    import subprocess
+    import sys
+
+    code = """
+import json, sys
+from pipeline.config import JobConfig
+from pipeline.stages import fit
+assert "tasks.segments" not in sys.modules
+cfg = JobConfig(scans=(), store="unused", methods=("nominal", "strips", "bspline", "robust"))
+fit.warm_up(cfg)
+import tasks.frame, tasks.segments, tasks.surfaces.nominal, tasks.surfaces.robust
+kernels = [tasks.frame.axis_components, tasks.frame.polar_in_place, tasks.segments._line_kernel,
+           tasks.segments._tube_kernel, tasks.segments._window_medians,
+           tasks.surfaces.nominal._lm_fit, tasks.surfaces.robust._robust_pass]
+print(json.dumps({k.py_func.__qualname__: len(k.signatures) for k in kernels}))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[2], check=False)
+    assert out.returncode == 0, out.stderr
+    loaded = json.loads(out.stdout.strip().splitlines()[-1])
+    assert all(n >= 1 for n in loaded.values()), loaded

@@ -29,6 +29,8 @@ from storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exis
 log = logging.getLogger(__name__)
 
 STAGES = ("ingest", "sections", "fit", "raster", "regions")
+#: seconds a failed job waits for the fit stage's warm-up thread (see ``_stop_warm_up``)
+WARM_UP_WAIT_S = 2.0
 
 
 def software_versions() -> dict[str, str]:
@@ -181,19 +183,26 @@ def run_job(
     except FurnaceError:
         for *_, tail in unfinished:
             tail.cancel()
+        _stop_warm_up(warm)
         if fresh and not store.stages():
             remove_store(cfg.store)  # bad input before anything finished: leave nothing behind
         raise
     except BaseException:
         for *_, tail in unfinished:
             tail.cancel()
+        _stop_warm_up(warm)
         raise
-    finally:
-        if warm is not None:
-            warm.join()  # a job that stops early leaves no thread behind (at most ~1-2 s)
     store.set_attrs(content_version=uuid.uuid4().hex[:12])
     summary.stats["dask_tasks"] = runner.tasks
     return summary
+
+
+def _stop_warm_up(warm: threading.Thread | None) -> None:
+    """On a job's failure: wait for the fit stage's warm-up to end (its code loads in ~1-2 s),
+    but not for long (on a fresh machine it compiles for a minute): the error is not held up,
+    and the thread, a daemon, only loads code."""
+    if warm is not None:
+        warm.join(timeout=WARM_UP_WAIT_S)
 
 
 def _warm_up_fit(cfg: JobConfig) -> None:

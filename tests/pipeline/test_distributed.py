@@ -218,3 +218,34 @@ def test_data_error_on_a_cluster_names_stage_scan_and_chunk(paper_job, tmp_path)
     assert "stage ingest" in err[0] and "scan 0" in err[0] and "chunk" in err[0]
     assert "KilledWorker" not in res.stderr
     assert not store.exists()
+
+
+def test_a_failed_job_is_not_held_up_by_the_fit_warm_up(paper_job, tmp_path, monkeypatch):
+    """The fit stage's code loads in a thread while the workers ingest; bad input stops the
+    job at once all the same (the thread is waited for a short while only)."""
+    from pipeline import job as job_module
+    from pipeline.stages import fit as fit_stage
+    from storage.errors import FurnaceError
+
+    release = threading.Event()
+    calls = []
+
+    def slow_warm_up(cfg):
+        calls.append(time.perf_counter())
+        release.wait(60)
+
+    monkeypatch.setattr(fit_stage, "warm_up", slow_warm_up)
+    bad = tmp_path / "bad.ptx"
+    bad.write_text("garbage\n1 2 3\n")
+    cfg = dataclasses.replace(load_job(str(paper_job.job), env={}), scans=(str(bad),),
+                              store=str(tmp_path / "bad.zarr"))
+    try:
+        with Runner(None, workers=1) as runner:
+            t0 = time.perf_counter()
+            with pytest.raises(FurnaceError, match="bad.ptx:1:"):
+                run_job(cfg, runner)
+            waited = time.perf_counter() - t0
+        assert len(calls) == 1  # it did run beside the job
+        assert waited < job_module.WARM_UP_WAIT_S + 5.0
+    finally:
+        release.set()

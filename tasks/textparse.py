@@ -657,6 +657,11 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
     The bytes are read with :func:`_at`: ``i`` only grows from 0, and an unsigned index spares
     numba's test for a negative one (which wraps round) at every byte (a 1.1 M line chunk 52 ->
     39 ns a line, the same values).
+
+    ``buf`` must be empty or end with LF (:func:`parse_point_lines` sees to it): a run of
+    digits or of blanks then always ends inside it, so those loops test no bound (a 4 MB piece
+    of a 446 M point furnace's scan 40 -> 35 ns a line, the same values); a token of more than
+    ``_MAX_DIGITS`` digits, whose integer wraps round in the loop, goes to the slow path.
     """
     n = buf.size
     i = 0
@@ -672,9 +677,9 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
             return line, ERR_LINE_COUNT, line, i, 0
         line_start = i
         for k in range(n_values):
-            while i < n and _is_blank(_at(buf, i)):
+            while _is_blank(_at(buf, i)):
                 i += 1
-            if i >= n or _at(buf, i) == _NL:
+            if _at(buf, i) == _NL:
                 return line, ERR_VALUE_COUNT, line, line_start, k
             tok = i
             neg = False
@@ -686,28 +691,28 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
                 i += 1
             q = np.int64(0)
             s0 = i
-            stop = min(n, i + _MAX_DIGITS)  # as in _parse_token: no overflow, a 19th digit
-            while i < stop:  # ends the fast path
-                c = _at(buf, i)
-                if c < 48 or c > 57:
+            while True:
+                dg = np.uint64(_at(buf, i)) - np.uint64(48)  # a byte below '0' wraps above 9
+                if dg > np.uint64(9):
                     break
-                q = q * 10 + (np.int64(c) - 48)
+                q = q * 10 + np.int64(dg)
                 i += 1
             nd = i - s0
             f = 0
-            if i < n and _at(buf, i) == 46:
+            if _at(buf, i) == 46:
                 i += 1
                 s1 = i
-                stop = min(n, i + _MAX_DIGITS - nd)
-                while i < stop:
-                    c = _at(buf, i)
-                    if c < 48 or c > 57:
+                while True:
+                    dg = np.uint64(_at(buf, i)) - np.uint64(48)
+                    if dg > np.uint64(9):
                         break
-                    q = q * 10 + (np.int64(c) - 48)
+                    q = q * 10 + np.int64(dg)
                     i += 1
                 f = i - s1
                 nd += f
-            if nd == 0 or (i < n and not (_is_blank(_at(buf, i)) or _at(buf, i) == _NL)):
+            # as in _parse_token, more than _MAX_DIGITS digits (a 19th overflows) end the fast
+            # path
+            if nd == 0 or nd > _MAX_DIGITS or not (_is_blank(_at(buf, i)) or _at(buf, i) == _NL):
                 v, i, code = _parse_number(buf, tok, n)
                 if code != OK:
                     return line, code, line, tok, k
@@ -854,6 +859,10 @@ def parse_point_lines(
     rgb = out.rgb[rows] if out.rgb is not None else np.empty((0, 3), dtype=np.uint8)
     o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
     off = out.offsets[rows] if out.offsets is not None else np.empty((0, 3), dtype=np.float32)
+    if buf.size and buf[-1] != _NL:
+        # the kernel's loops rely on a final LF (the last line of a file may lack one): the
+        # same text with one, which ends a line as the end of the text does
+        buf = np.concatenate([buf, np.array([_NL], dtype=np.uint8)])
     done, code, line, pos, count = _parse_point_lines(buf, n_lines, n_values, m, out.xyz[rows],
                                                       out.intensity[rows], rgb, o, off)
     if code != OK:

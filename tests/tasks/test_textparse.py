@@ -329,6 +329,29 @@ def test_point_lines_without_final_newline_and_with_crlf() -> None:
     assert got.intensity[2] == 0.25
 
 
+@pytest.mark.parametrize("end", [b"", b"\n", b"\r\n", b" \t", b"\n \n"])
+def test_point_lines_with_long_digit_runs_at_any_end(end: bytes) -> None:
+    # runs of 18, 19, 21 and 22 digits: past 18 the fast path's integer would wrap round, so
+    # those tokens go to the slow path; last on a text that ends with or without a newline
+    toks = [b"123456789012345678", b"-1234567890123456789", b"0.00000000000000000012345",
+            b"98765432109876543210.5"]
+    buf = _buf(b" ".join(toks) + end)
+    before = buf.copy()
+    got = parse_point_lines(buf, 1, 4, M4)
+    assert got.xyz[0].tolist() == [float(t) for t in toks[:3]]
+    assert got.intensity[0] == np.float32(float(toks[3]))
+    np.testing.assert_array_equal(buf, before)  # the caller's bytes, as they were
+
+
+def test_point_lines_end_where_the_buffer_ends() -> None:
+    # a piece of a larger buffer (as the ingest parses a chunk): the digits after the piece's
+    # last token are not its
+    whole = _buf(b"1 2 3 0.5\n-4 5 6 0.25" + b"987654321\n")
+    got = parse_point_lines(whole[:21], 2, 4, M4)
+    assert got.xyz[1].tolist() == [-4.0, 5.0, 6.0]
+    assert got.intensity[1] == 0.25
+
+
 def test_point_lines_with_exponents_and_signs() -> None:
     got = parse_point_lines(_buf(b"+1e2 -2.5E-1 .5 1e0\n"), 1, 4, M4)
     assert got.xyz[0].tolist() == [100.0, -0.25, 0.5]

@@ -77,7 +77,9 @@ def machine_gauge(repeats: int = 5) -> dict[str, float]:
     ``repeats``; the parse is a quarter of a run's worker time), and first touches of memory
     the process has not used before (us a 4 KiB page: the stores' writes take fresh pages of
     page cache). A run's figures compare with another's in the light of these, taken beside
-    each; the workload is fixed, so the numbers move with the machine alone."""
+    each; the workload is fixed, so the numbers move with the machine alone, except where the
+    parse kernel itself changed: its bound-free digit loops (commit 3fe19d0) parse ~15 % faster,
+    so gauges from before it read that much higher for the same hour."""
     import mmap
 
     import numpy as np

@@ -1216,25 +1216,6 @@ def _tube_costs(z, r, w, zt, g, rt, norm, sign, grid, out):  # pragma: no cover 
 
 
 @ngjit
-def _argmin(a):  # pragma: no cover - compiled
-    """numpy.argmin of a 1-D array without NaN (the first of equal minima)."""
-    k = 0
-    for i in range(1, a.size):
-        if a[i] < a[k]:
-            k = i
-    return k
-
-
-@ngjit
-def _linspace(lo, hi, n, out):  # pragma: no cover - compiled
-    """numpy.linspace(lo, hi, n) into ``out`` (the same formula: lo + k step, the end exact)."""
-    step = (hi - lo) / (n - 1)
-    for k in range(n):
-        out[k] = k * step + lo
-    out[n - 1] = hi
-
-
-@ngjit
 def _tube_kernel(z, r, w, c0, c1, zt, sign):  # pragma: no cover - compiled
     """:func:`_tangent_tube` compiled: (ok, tube, sse_w); a 64-point grid of log(tube) from the
     bound to a flat arc, then three zooms of 17 points around the best (clipped to the range)."""
@@ -1256,20 +1237,18 @@ def _tube_kernel(z, r, w, c0, c1, zt, sign):  # pragma: no cover - compiled
     t_max = max(1e3 * (1.0 + (zhi - zlo)), 10 * t_min)
     rt = c0 + c1 * zt
     lo, hi = np.log(t_min), np.log(t_max)
-    grid = np.empty(64)
-    _linspace(lo, hi, 64, grid)
+    grid = np.linspace(lo, hi, 64)  # numba's: numpy's values bit for bit
     c = np.empty(64)
     _tube_costs(z, r, w, zt, g, rt, norm, sign, grid, c)
-    k = _argmin(c)
+    k = np.argmin(c)
     step = grid[1] - grid[0]
-    fine = np.empty(17)
     cf = np.empty(17)
     best_t, best_c = grid[k], c[k]
     for _ in range(3):  # zoom in around the best grid point
-        _linspace(best_t - step, best_t + step, 17, fine)
+        fine = np.linspace(best_t - step, best_t + step, 17)
         for j in range(17):
             fine[j] = min(max(fine[j], lo), hi)
         _tube_costs(z, r, w, zt, g, rt, norm, sign, fine, cf)
-        kk = _argmin(cf)
+        kk = np.argmin(cf)
         best_t, best_c, step = fine[kk], cf[kk], fine[1] - fine[0]
     return True, np.exp(best_t), best_c

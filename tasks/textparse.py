@@ -39,10 +39,12 @@ __all__ = [
     "PointFormatError",
     "ParsedPoints",
     "find_byte",
+    "rfind_byte",
     "skip_whitespace",
     "record_line_starts",
     "parse_floats",
     "parse_point_lines",
+    "parse_leading_point_lines",
     "empty_points",
     "format_point_lines",
     "format_line_bytes",
@@ -192,6 +194,21 @@ def _find_byte(buf, start, end, byte):  # pragma: no cover - compiled
         if buf[i] == byte:
             return i
     return -1
+
+
+@ngjit
+def _rfind_byte(buf, start, end, byte):  # pragma: no cover - compiled
+    for i in range(end - 1, start - 1, -1):
+        if buf[i] == byte:
+            return i
+    return -1
+
+
+def rfind_byte(buf: np.ndarray, start: int, end: int, byte: int) -> int:
+    """Index of the last ``byte`` in ``buf[start:end]`` (absolute), or -1 when absent."""
+    _check_buffer(buf)
+    start, end = _clip(buf, start, end)
+    return int(_rfind_byte(buf, start, end, np.uint8(byte)))
 
 
 def find_byte(buf: np.ndarray, start: int, end: int, byte: int) -> int:
@@ -644,14 +661,18 @@ def _is_blank(c):  # pragma: no cover - compiled
 
 
 @ngjit
-def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # pragma: no cover
+def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off,
+                       open_end):  # pragma: no cover
     """Parse ``n_lines`` point lines of ``n_values`` values each, to world coordinates; with
     ``off`` of n_lines rows, also to float32 offsets from ``o``, and xyz then ``o + off``.
 
     Returns (lines parsed, code, line index, byte position, count): on error, ``line index`` is
     the 0-based line, ``byte position`` the start of the bad token (or line) and ``count`` the
     number of values found on the line (ERR_VALUE_COUNT) or the value index (ERR_NOT_FINITE,
-    ERR_COLOUR). The plain-decimal fast path of :func:`_parse_token` is written out inline here
+    ERR_COLOUR). With ``open_end`` the text may hold more or fewer lines than ``n_lines``: the
+    kernel stops after ``n_lines`` or where the text ends, whichever comes first, and returns
+    (lines parsed, OK, 0, the byte after the last line parsed, 0). The plain-decimal fast
+    path of :func:`_parse_token` is written out inline here
     (a separate call measured 35% slower); other tokens go to :func:`_parse_number`.
 
     The bytes are read with :func:`_at`: ``i`` only grows from 0, and an unsigned index spares
@@ -674,6 +695,8 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
     o0, o1, o2 = o[0], o[1], o[2]
     for line in range(n_lines):
         if i >= n:
+            if open_end:
+                return line, OK, 0, i, 0
             return line, ERR_LINE_COUNT, line, i, 0
         line_start = i
         for k in range(n_values):
@@ -775,6 +798,8 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off):  # p
                 rgb[line, 0] = np.uint8(np.int64(vals[4] + 0.5))
                 rgb[line, 1] = np.uint8(np.int64(vals[5] + 0.5))
                 rgb[line, 2] = np.uint8(np.int64(vals[6] + 0.5))
+    if open_end:
+        return n_lines, OK, 0, i, 0
     # past the last line: only whitespace may remain
     while i < n and _is_space(_at(buf, i)):
         i += 1
@@ -843,6 +868,51 @@ def parse_point_lines(
         more or fewer lines than ``n_lines``.
     """
     _check_buffer(buf)
+    if buf.size and buf[-1] != _NL:
+        # the kernel's loops rely on a final LF (the last line of a file may lack one): the
+        # same text with one, which ends a line as the end of the text does
+        buf = np.concatenate([buf, np.array([_NL], dtype=np.uint8)])
+    out = _parse_into(buf, n_lines, n_values, matrix, origin, into, False)[0]
+    return out
+
+
+def parse_leading_point_lines(
+    buf: np.ndarray, n_lines: int, n_values: int, matrix: np.ndarray,
+    origin: np.ndarray | None = None, *, into: tuple[ParsedPoints, int],
+) -> tuple[int, int]:
+    """Parse the first ``n_lines`` point lines of ``buf``, or all it holds when fewer.
+
+    For text whose length is not known beforehand (a run of columns read from where the one
+    before ended): as :func:`parse_point_lines` into ``into``'s rows ``[row, row + n_lines)``,
+    except that ``buf`` may go on past the lines wanted or end before them.
+
+    Parameters
+    ----------
+    buf : uint8 array
+        Whole lines: empty or ending with LF.
+
+    Returns
+    -------
+    (lines, nbytes)
+        How many lines were parsed and the bytes they take from the start of ``buf``: ``buf``
+        holds fewer than ``n_lines`` when ``nbytes == buf.size`` and ``lines < n_lines``.
+
+    Raises
+    ------
+    TextParseError
+        As :func:`parse_point_lines`, except for the line count.
+    """
+    _check_buffer(buf)
+    if buf.size and buf[-1] != _NL:
+        raise ValueError("the text must end with a whole line (LF)")
+    _, done, pos = _parse_into(buf, n_lines, n_values, matrix, origin, into, True)
+    return done, pos
+
+
+def _parse_into(buf: np.ndarray, n_lines: int, n_values: int, matrix: np.ndarray,
+                origin: np.ndarray | None, into: tuple[ParsedPoints, int] | None,
+                open_end: bool) -> tuple[ParsedPoints, int, int]:
+    """Check the arguments and run the kernel: (arrays, lines parsed, byte after them)."""
     if n_values not in (4, 7):
         raise ValueError(f"n_values must be 4 or 7, not {n_values}")
     if n_lines < 0:
@@ -859,17 +929,13 @@ def parse_point_lines(
     rgb = out.rgb[rows] if out.rgb is not None else np.empty((0, 3), dtype=np.uint8)
     o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
     off = out.offsets[rows] if out.offsets is not None else np.empty((0, 3), dtype=np.float32)
-    if buf.size and buf[-1] != _NL:
-        # the kernel's loops rely on a final LF (the last line of a file may lack one): the
-        # same text with one, which ends a line as the end of the text does
-        buf = np.concatenate([buf, np.array([_NL], dtype=np.uint8)])
     done, code, line, pos, count = _parse_point_lines(buf, n_lines, n_values, m, out.xyz[rows],
-                                                      out.intensity[rows], rgb, o, off)
+                                                      out.intensity[rows], rgb, o, off, open_end)
     if code != OK:
         raise TextParseError(
             int(line), _point_message(buf, int(code), int(pos), int(count), n_values,
                                       n_lines, int(done)), int(code))
-    return out
+    return out, int(done), int(pos)
 
 
 def _point_message(buf, code, pos, count, n_values, n_lines, done) -> str:

@@ -47,17 +47,24 @@ from tasks.textparse import (
     find_byte,
     format_point_lines,
     parse_floats,
+    parse_leading_point_lines,
     parse_point_lines,
     record_line_starts,
+    rfind_byte,
     skip_whitespace,
 )
 
 __all__ = [
+    "FileProbe",
     "PTXScan",
     "ScanChunk",
     "ScanHeader",
+    "TextAfterScan",
+    "TruncatedScan",
     "index_ptx",
+    "probe_ptx",
     "read_chunk",
+    "read_columns_from",
     "read_scan",
     "write_ptx",
 ]
@@ -314,6 +321,59 @@ def index_ptx(path: str, chunk_columns: int, *, block_bytes: int = 32 << 20) -> 
 
 
 def _index_scan(cur: _Cursor, path: str, index: int, chunk_columns: int) -> ScanHeader:
+    h = _scan_header(cur, path, index)
+    name = f"scan {index + 1}"
+    data_line = h.data_line
+    columns, rows = h.columns, h.rows
+    total = columns * rows
+    n_chunks = -(-columns // chunk_columns)
+    offsets = np.empty(n_chunks + 1, dtype=np.int64)
+    offsets[0] = h.chunk_offsets[0]
+
+    def truncated(found: int) -> TruncatedScan:
+        return _truncated(path, name, data_line, total, found)
+
+    step = chunk_columns * rows
+    done = 1
+    n_out = 1
+    if done == total or done % step == 0:
+        offsets[n_out] = cur.offset
+        n_out += 1
+    while done < total:
+        if not cur.refill():
+            break
+        pos, done, n_out = record_line_starts(
+            cur.buf, cur.pos, cur.end, done, step, total, cur.base, offsets, n_out)
+        cur.consumed_to(pos)
+    cur.line = data_line + done
+    if done < total:
+        # end of file: a last line without LF still counts
+        if cur.last_byte not in (-1, 10):
+            done += 1
+            if done == total:
+                offsets[n_out] = cur.offset
+                n_out += 1
+        if done < total:
+            raise truncated(done)
+    if n_out != n_chunks + 1:  # pragma: no cover - guards the kernel's bookkeeping
+        raise RuntimeError(f"index of {path} found {n_out - 1} chunks, expected {n_chunks}")
+    return dataclasses.replace(h, chunk_columns=chunk_columns,
+                               chunk_offsets=tuple(int(o) for o in offsets))
+
+
+class TruncatedScan(PTXFormatError):
+    """A scan whose file ends before its last point line (the line: the last one there is)."""
+
+
+def _truncated(path: str, name: str, data_line: int, total: int, found: int) -> TruncatedScan:
+    return TruncatedScan(
+        path, data_line + found - 1,
+        f"{name} is truncated: expected {total} point lines, file ends after {found}")
+
+
+def _scan_header(cur: _Cursor, path: str, index: int) -> ScanHeader:
+    """Parse the header of the scan at the cursor and its first point line (to count its
+    values): the scan with one chunk of all its columns, of which only the start is known."""
     header_line = cur.line
     name = f"scan {index + 1}"
     at_file_start = cur.offset == 0
@@ -350,20 +410,10 @@ def _index_scan(cur: _Cursor, path: str, index: int, chunk_columns: int) -> Scan
                                      f"matrix row {r + 1}"))
 
     data_line = header_line + HEADER_LINES
-    total = columns * rows
-    n_chunks = -(-columns // chunk_columns)
-    offsets = np.empty(n_chunks + 1, dtype=np.int64)
-    offsets[0] = cur.offset
-
-    def truncated(found: int) -> PTXFormatError:
-        last = data_line + found - 1
-        return PTXFormatError(
-            path, last,
-            f"{name} is truncated: expected {total} point lines, file ends after {found}")
-
+    data_start = cur.offset
     first = cur.readline()
     if first is None:
-        raise truncated(0)
+        raise _truncated(path, name, data_line, columns * rows, 0)
     text, too_long = first
     _check_text(path, data_line, text, "a point line")
     if too_long:
@@ -371,31 +421,6 @@ def _index_scan(cur: _Cursor, path: str, index: int, chunk_columns: int) -> Scan
     n_values = len(text.split())
     if n_values not in (4, 7):
         raise PTXFormatError(path, data_line, f"line has {n_values} values, expected 4 or 7")
-
-    step = chunk_columns * rows
-    done = 1
-    n_out = 1
-    if done == total or done % step == 0:
-        offsets[n_out] = cur.offset
-        n_out += 1
-    while done < total:
-        if not cur.refill():
-            break
-        pos, done, n_out = record_line_starts(
-            cur.buf, cur.pos, cur.end, done, step, total, cur.base, offsets, n_out)
-        cur.consumed_to(pos)
-    cur.line = data_line + done
-    if done < total:
-        # end of file: a last line without LF still counts
-        if cur.last_byte not in (-1, 10):
-            done += 1
-            if done == total:
-                offsets[n_out] = cur.offset
-                n_out += 1
-        if done < total:
-            raise truncated(done)
-    if n_out != n_chunks + 1:  # pragma: no cover - guards the kernel's bookkeeping
-        raise RuntimeError(f"index of {path} found {n_out - 1} chunks, expected {n_chunks}")
     return ScanHeader(
         path=path,
         index=index,
@@ -407,8 +432,8 @@ def _index_scan(cur: _Cursor, path: str, index: int, chunk_columns: int) -> Scan
         header_line=header_line,
         data_line=data_line,
         n_values=n_values,
-        chunk_columns=chunk_columns,
-        chunk_offsets=tuple(int(o) for o in offsets),
+        chunk_columns=columns,
+        chunk_offsets=(data_start,),
     )
 
 
@@ -599,6 +624,221 @@ def _read_chunks(ranges: Any, header: ScanHeader, c_from: int, c_to: int,
         columns=(c0, c1),
         offsets=None if parsed.offsets is None else parsed.offsets.reshape(*shape, 3),
     )
+
+
+# --------------------------------------------------------------------------- read on
+
+
+@dataclass(frozen=True, slots=True)
+class FileProbe:
+    """The start of a PTX file (:func:`probe_ptx`): enough to read its first scan column run
+    after column run, each from where the one before ended, without indexing it first."""
+
+    #: the first scan's header, with one chunk of all its columns: ``chunk_offsets`` holds only
+    #: the byte of its first point line
+    header: ScanHeader
+    size: int  #: bytes of the file
+    line_bytes: float  #: bytes a point line takes, on average, in the lines the probe read
+    #: where the probe saw more than whitespace after the first scan's lines (a small file
+    #: read whole), else None
+    text_after: int | None = None
+
+    @property
+    def data_start(self) -> int:
+        return self.header.chunk_offsets[0]
+
+    def one_scan_likely(self, factor: float = 1.5) -> bool:
+        """Whether the file seems to hold one scan: nothing but whitespace after it where the
+        probe saw its end, else a file no more than ``factor`` times what the scan's lines
+        would take at :attr:`line_bytes` (a file of two like scans is twice that). A guess,
+        which :func:`read_columns_from` checks at the scan's end (:class:`TextAfterScan`)."""
+        if self.text_after is not None:
+            return False
+        guess = self.data_start + self.header.n_points * self.line_bytes
+        return self.size <= factor * guess + 4096
+
+
+#: bytes read by :func:`probe_ptx`
+PROBE_BYTES = 1 << 20
+
+
+def probe_ptx(path: str) -> FileProbe:
+    """Parse the first scan's header and first point line, and measure the point lines that
+    follow them in the first :data:`PROBE_BYTES` of the file.
+
+    Raises
+    ------
+    PTXFormatError
+        As :func:`index_ptx` for an empty file or a bad header or first point line.
+    """
+    path = str(path)
+    fs, local_path = fsspec.core.url_to_fs(path)
+    size = int(fs.size(local_path))
+    with _ranges(path) as ranges:
+        cur = _Cursor(ranges, PROBE_BYTES)
+        if not cur.skip_whitespace():
+            what = "file is empty" if size == 0 else "file holds only whitespace, no scan"
+            raise PTXFormatError(path, None, what)
+        header = _scan_header(cur, path, 0)
+        start, total = header.chunk_offsets[0], header.n_points
+        lines, stop, after = 1, cur.offset, None  # the first line: read by the header's parse
+        if lines < total and cur.refill():
+            end = np.empty(1, dtype=np.int64)
+            pos, lines, found = record_line_starts(cur.buf, cur.pos, cur.end, lines, total,
+                                                   total, cur.base, end, 0)
+            if found:  # the whole scan is in the block: what follows it?
+                stop = int(end[0])
+                rest, _ = skip_whitespace(cur.buf, pos, cur.end)
+                if rest < cur.end:
+                    after = cur.base + rest
+            else:
+                last = rfind_byte(cur.buf, cur.pos, cur.end, 10)
+                stop = cur.base + last + 1 if last >= 0 else cur.offset
+    return FileProbe(header, size, (stop - start) / lines, after)
+
+
+class TextAfterScan(Exception):
+    """More than whitespace follows a scan read to its end with :func:`read_columns_from`:
+    another scan, or text that is not one (which :func:`index_ptx` reports)."""
+
+    def __init__(self, path: str, offset: int) -> None:
+        self.path = path
+        self.offset = int(offset)
+        super().__init__(f"{path}: text after the first scan at byte {offset}")
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (TextAfterScan, (self.path, self.offset))
+
+
+def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
+                      origin: Sequence[float] | None = None, *, marks: Sequence[int] = (),
+                      size_hint: int | None = None,
+                      to_end: bool = False) -> tuple[ScanChunk, dict[int, int]]:
+    """Read and parse columns ``[c0, c1)`` of a scan from ``start_byte`` (where column ``c0``
+    starts), finding where they end as they are parsed: no index needed.
+
+    The bytes are read in a thread, ``size_hint`` of them at first (a guess: a short one is
+    read on from where the lines parsed end), while the lines that have come are parsed in
+    pieces of about :data:`PARSE_PIECE_BYTES`.
+
+    Parameters
+    ----------
+    marks : sequence of int
+        Columns in ``[c0, c1]`` whose first byte to report (``c1``: the byte after the last
+        column read, always reported).
+    to_end : bool
+        Columns up to the scan's last (``c1 == header.columns``): check that only whitespace
+        follows them to the end of the file.
+
+    Returns
+    -------
+    (ScanChunk, dict)
+        The columns, as :func:`read_columns` gives them, and the file offset of each mark.
+
+    Raises
+    ------
+    PTXFormatError
+        As :func:`read_chunk`, and a truncated scan as :func:`index_ptx` reports it.
+    TextAfterScan
+        With ``to_end``, more than whitespace after the scan.
+    """
+    if not 0 <= c0 < c1 <= header.columns:
+        raise ValueError(f"columns [{c0}, {c1}) are not inside the {header.columns} columns of "
+                         f"{header.path}")
+    if to_end and c1 != header.columns:
+        raise ValueError(f"columns [{c0}, {c1}) do not end the scan of {header.columns} columns")
+    wanted = sorted({int(c) for c in marks} | {c1})
+    if wanted[0] < c0 or wanted[-1] != c1:
+        raise ValueError(f"marks {list(marks)} are not inside columns [{c0}, {c1}]")
+    rows = header.rows
+    n_lines = (c1 - c0) * rows
+    targets = [(c - c0) * rows for c in wanted]
+    first_line = header.data_line + c0 * rows
+    o = None if origin is None else np.asarray(origin, np.float64)
+    m = header.matrix_array()
+    parsed = empty_points(n_lines, header.n_values, o is not None)
+    found: dict[int, int] = {}
+    size = int(size_hint) if size_hint else n_lines * 64
+    with _ranges(header.path) as ranges:
+        base, pos, done, t = int(start_byte), 0, 0, 0
+        buf = aligned_buffer(max(size, 1), base)
+        pending = ranges.start(buf, base)
+        try:
+            want = min(PARSE_PIECE_BYTES, buf.size)
+            while True:
+                while t < len(targets) and done == targets[t]:
+                    found[wanted[t]] = base + pos
+                    t += 1
+                if done == n_lines:
+                    break
+                got = pending.wait(want)
+                eof = got < want  # the read ended before the bytes asked for
+                last = rfind_byte(buf, pos, got, 10)
+                if last >= 0:
+                    piece = buf[pos:last + 1]
+                elif eof and got > pos:
+                    # the file's last line, without an LF: parsed as one that has it
+                    piece = np.concatenate([buf[pos:got], np.array([10], np.uint8)])
+                elif eof:
+                    raise _truncated(header.path, f"scan {header.index + 1}",
+                                     header.data_line, header.n_points, c0 * rows + done)
+                elif got - pos > MAX_LINE_BYTES:
+                    raise PTXFormatError(header.path, first_line + done,
+                                         f"point line is longer than {MAX_LINE_BYTES} bytes")
+                elif got < buf.size:
+                    want = min(got + PARSE_PIECE_BYTES, buf.size)  # the line's end is coming
+                    continue
+                else:
+                    # the guess was short: read on from the line the buffer cuts
+                    pending.stop()
+                    per = (base + pos - start_byte) / done if done else 64.0
+                    base += pos
+                    pos = 0
+                    buf = aligned_buffer(int((n_lines - done) * per * 1.05) + (64 << 10), base)
+                    pending = ranges.start(buf, base)
+                    want = min(PARSE_PIECE_BYTES, buf.size)
+                    continue
+                try:
+                    k, nbytes = parse_leading_point_lines(piece, targets[t] - done,
+                                                          header.n_values, m, o,
+                                                          into=(parsed, done))
+                except TextParseError as e:
+                    raise PTXFormatError(header.path, first_line + done + e.line_index,
+                                         e.message) from None
+                done += k
+                pos += min(nbytes, got - pos)
+                want = min(pos + PARSE_PIECE_BYTES, buf.size)
+            if to_end:
+                pending = _check_rest(ranges, header.path, buf, base, pos, pending)
+        finally:
+            pending.stop()
+    shape = (c1 - c0, rows)
+    chunk = ScanChunk(
+        xyz=parsed.xyz.reshape(*shape, 3),
+        intensity=parsed.intensity.reshape(shape),
+        rgb=None if parsed.rgb is None else parsed.rgb.reshape(*shape, 3),
+        columns=(c0, c1),
+        offsets=None if parsed.offsets is None else parsed.offsets.reshape(*shape, 3),
+    )
+    return chunk, found
+
+
+def _check_rest(ranges: Any, path: str, buf: np.ndarray, base: int, pos: int,
+                pending: Any) -> Any:
+    """Raise :class:`TextAfterScan` unless only whitespace follows ``base + pos`` to the end of
+    the file; returns the read in progress (for the caller to stop)."""
+    while True:
+        got = pending.wait(buf.size)
+        p, _ = skip_whitespace(buf, pos, got)
+        if p < got:
+            raise TextAfterScan(path, base + p)
+        if got < buf.size:
+            return pending
+        pending.stop()
+        base += got
+        pos = 0
+        buf = aligned_buffer(64 << 10, base)
+        pending = ranges.start(buf, base)
 
 
 # --------------------------------------------------------------------------- write

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -15,9 +16,12 @@ from storage.errors import PTXFormatError
 from storage.ptx import (
     PTXScan,
     ScanHeader,
+    TextAfterScan,
     index_ptx,
+    probe_ptx,
     read_chunk,
     read_columns,
+    read_columns_from,
     read_scan,
     write_ptx,
 )
@@ -500,3 +504,129 @@ def test_a_bad_token_in_a_later_piece_names_its_line(tmp_path: Path, monkeypatch
     Path(path).write_bytes(Path(path).read_bytes()[: off[35]])
     with pytest.raises(PTXFormatError, match="bytes early: it changed since it was indexed"):
         read_columns(h, 32, h.columns, off[32], off[-1], column_offsets=off[32:])
+
+
+# --------------------------------------------------------------------------- read on, no index
+
+
+def _read_on(path: str, per: int, origin=None, hint=None, halo: bool = True):
+    """A scan read run after run of ``per`` columns, each from where the one before said the
+    next starts (a run reads one column before and two after its own, as ingest tasks do)."""
+    probe = probe_ptx(path)
+    h = probe.header
+    start = probe.data_start
+    runs, offsets = [], {0: start}
+    for c0 in range(0, h.columns, per):
+        c1 = min(c0 + per, h.columns)
+        lo, hi = (max(c0 - 1, 0), min(c1 + 2, h.columns)) if halo else (c0, c1)
+        nxt = max(c1 - 1, 0) if halo else c1
+        size = hint if hint is not None else None
+        got, found = read_columns_from(h, lo, hi, start, origin, marks=(lo, c0, c1, nxt),
+                                       size_hint=size, to_end=hi == h.columns)
+        assert found[lo] == start and set(found) == {lo, c0, c1, nxt, hi}
+        offsets.update(found)
+        runs.append((lo, hi, got))
+        start = found[nxt]
+    return probe, runs, offsets
+
+
+@pytest.mark.parametrize(("rgb", "crlf", "final_lf", "piece_bytes", "hint", "per"), [
+    (False, False, True, 4 << 20, None, 3),
+    (True, True, True, 4 << 20, None, 7),
+    (False, False, False, 100, None, 5),
+    (True, False, False, 1, 1, 2),       # every guess short: read on line by line
+    (False, True, True, 333, 500, 1),
+    (False, False, True, 4 << 20, 10 << 20, 40),  # one run, the guess far past the end
+])
+def test_read_columns_from_is_the_indexed_read(tmp_path: Path, monkeypatch, rgb: bool,
+                                               crlf: bool, final_lf: bool, piece_bytes: int,
+                                               hint: int | None, per: int) -> None:
+    """Runs read without an index, each starting where the one before said, give the indexed
+    read's points bit for bit and the index's column offsets, for any piece size and guess."""
+    monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", piece_bytes)
+    rng = np.random.default_rng(per * 10 + piece_bytes % 97)
+    path = str(tmp_path / "on.ptx")
+    write_ptx(path, [_random_scan(rng, 40, 13, rgb)], crlf=crlf)
+    if not final_lf:
+        Path(path).write_bytes(Path(path).read_bytes().rstrip())
+    (h,) = index_ptx(path, 1)
+    origin = (637000.0, 849000.0, 430.0)
+    probe, runs, offsets = _read_on(path, per, origin, hint)
+    assert probe.size == os.path.getsize(path)
+    assert dataclasses.replace(probe.header, chunk_columns=1,
+                               chunk_offsets=h.chunk_offsets) == h
+    assert probe.one_scan_likely()
+    assert offsets == {c: h.chunk_offsets[c] for c in offsets}
+    for lo, hi, got in runs:
+        want = read_columns(h, lo, hi, h.chunk_offsets[lo], h.chunk_offsets[hi], origin)
+        assert got.columns == (lo, hi)
+        np.testing.assert_array_equal(got.xyz, want.xyz)
+        np.testing.assert_array_equal(got.offsets, want.offsets)
+        np.testing.assert_array_equal(got.intensity, want.intensity)
+        if rgb:
+            np.testing.assert_array_equal(got.rgb, want.rgb)
+
+
+def test_probe_measures_the_lines_and_guesses_several_scans(tmp_path: Path) -> None:
+    rng = np.random.default_rng(11)
+    scan = _random_scan(rng, 300, 50, False)
+    one, two = str(tmp_path / "one.ptx"), str(tmp_path / "two.ptx")
+    write_ptx(one, [scan])
+    write_ptx(two, [scan, scan])
+    (h,) = index_ptx(one, 1)
+    p = probe_ptx(one)
+    actual = (h.chunk_offsets[-1] - h.chunk_offsets[0]) / h.n_points
+    assert abs(p.line_bytes - actual) < 0.05 * actual
+    assert p.one_scan_likely()
+    assert not probe_ptx(two).one_scan_likely(factor=1.5)
+    for text, message in [(b"", "file is empty"), (b" \n\t", "only whitespace"),
+                          (HEADER.encode() + b"1 2 3\n", "line has 3 values")]:
+        with pytest.raises(PTXFormatError, match=message):
+            probe_ptx(_write(tmp_path, text))
+
+
+@pytest.mark.parametrize("tail", ["", "\n", "  \n\n\t\r\n  ", "\n" * 70_000])
+def test_the_last_run_accepts_trailing_whitespace(tmp_path: Path, tail: str) -> None:
+    path = _write(tmp_path, GOOD + tail)
+    _, runs, offsets = _read_on(path, 2, hint=64)
+    assert offsets[3] == len(GOOD)
+
+
+@pytest.mark.parametrize("after", [HEADER + POINTS, "garbage\n", "\n\n   x"])
+def test_the_last_run_finds_text_after_the_scan(tmp_path: Path, after: str) -> None:
+    path = _write(tmp_path, GOOD + after)
+    with pytest.raises(TextAfterScan) as e:
+        _read_on(path, 2, hint=64)
+    assert e.value.path == path
+    assert len(GOOD) <= e.value.offset < len(GOOD) + len(after)
+    data = Path(path).read_bytes()
+    assert data[e.value.offset:e.value.offset + 1] == after.lstrip()[:1].encode()
+    assert data[len(GOOD):e.value.offset].strip() == b""
+
+
+@pytest.mark.parametrize("keep", [len(HEADER) + 17 * k - cut for k, cut in
+                                  [(5, 0), (5, 3), (3, 1), (1, 0), (0, 0)]])
+def test_a_truncated_scan_is_reported_as_the_index_does(tmp_path: Path, keep: int) -> None:
+    path = _write(tmp_path, GOOD[:keep])
+    want = _index_error(path)
+    for per, hint in [(1, 8), (3, None), (2, 1)]:
+        with pytest.raises(PTXFormatError) as e:
+            _read_on(path, per, hint=hint, halo=False)
+        assert (e.value.line, e.value.message) == (want.line, want.message)
+
+
+def test_read_columns_from_names_the_line_of_a_bad_token(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", 200)
+    rng = np.random.default_rng(12)
+    path = str(tmp_path / "bad-on.ptx")
+    write_ptx(path, [_random_scan(rng, 40, 13, False)])
+    lines = Path(path).read_text().split("\n")
+    bad = 11 + 30 * 13 + 5  # 1-based: column 30, row 5
+    fields = lines[bad - 1].split()
+    fields[1] = "4,5"
+    lines[bad - 1] = " ".join(fields)
+    Path(path).write_text("\n".join(lines))
+    with pytest.raises(PTXFormatError) as e:
+        _read_on(path, 8, hint=300)
+    assert e.value.line == bad
+    assert e.value.message == "'4,5' is not a number"

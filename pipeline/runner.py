@@ -15,6 +15,7 @@ import functools
 import importlib.util
 import logging
 import os
+import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol
@@ -26,6 +27,8 @@ from storage.errors import FurnaceError
 log = logging.getLogger(__name__)
 
 LOCAL_SCHEDULERS = ("sync", "threads")
+#: how long a cancelled group waits, at most, for its tasks that had started to end
+CANCEL_WAIT_S = 60.0
 
 #: the environment of a local cluster's workers: one single-threaded worker a core, so neither
 #: numba (the nanny does not limit it) nor Zarr's codec pool (six threads by default) may start
@@ -242,6 +245,20 @@ class Runner:
         """
         return Pending(self, label, fn, list(items), args, kwargs, priority=priority)
 
+    def _wait_ended(self, keys: set[Any], timeout_s: float = CANCEL_WAIT_S) -> None:
+        """Wait until no worker runs any of ``keys`` (a cancelled task that had started runs
+        to its end on its worker)."""
+        assert self.client is not None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                running = self.client.run(_executing_keys)
+            except Exception:  # noqa: BLE001 - a worker gone: nothing of it runs any more
+                return
+            if not any(k in keys for ks in running.values() for k in ks):
+                return
+            time.sleep(0.02)
+
     @contextlib.contextmanager
     def _stage(self, label: str, total: int) -> Iterator[Callable[[], None]]:
         if self.progress is None:
@@ -294,11 +311,23 @@ class Pending:
     def __len__(self) -> int:
         return len(self._futures) if self.runner.client is not None else len(self._results)
 
-    def extend(self, items: Sequence[Any]) -> None:
-        """Add items (their tasks start now); their results follow the earlier ones."""
+    def extend(self, items: Sequence[Any], after: Sequence[int | None] | None = None) -> None:
+        """Add items (their tasks start now); their results follow the earlier ones.
+
+        With ``after``, item ``i`` waits for the item of index ``after[i]`` in this group (an
+        earlier one, here or before; None: none) and is called ``fn(item, its result, *args,
+        **kwargs)`` (``fn(item, None, ...)`` for None): chains of tasks, each taking what the
+        one before found.
+        """
         items = list(items)
         if not items:
             return
+        first = len(self)
+        if after is not None:
+            after = list(after)
+            if len(after) != len(items) or any(
+                    a is not None and not 0 <= a < first + i for i, a in enumerate(after)):
+                raise ValueError("each item can only wait for an earlier one")
         r = self.runner
         r.tasks += len(items)
         set_total = getattr(self._advance, "set_total", None)
@@ -308,15 +337,28 @@ class Pending:
             if self._error is None:  # after a failure the group runs nothing more
                 try:
                     self._results += _compute_local(r.scheduler, self._bound, items,
-                                                    self._advance)
+                                                    self._advance, after, self._results)
                 except Exception as exc:  # raised by completed() / result(), as on a cluster
                     self._error = exc
             return
-        first = len(self._futures)
-        n = len(items)
-        self._futures += r.client.map(
-            self._bound, items, pure=False, retries=0, priority=self.priority,
-            key=[f"{self.label}-{self._token}-{first + i}" for i in range(n)])
+        # one map of every run of items that waits only for items before the run
+        lo = 0
+        while lo < len(items):
+            hi = lo + 1
+            while hi < len(items) and (after is None or after[hi] is None
+                                       or after[hi] < first + lo):
+                hi += 1
+            keys = [f"{self.label}-{self._token}-{first + i}" for i in range(lo, hi)]
+            if after is None:
+                self._futures += r.client.map(
+                    self._bound, items[lo:hi], pure=False, retries=0, priority=self.priority,
+                    key=keys)
+            else:
+                before = [None if a is None else self._futures[a] for a in after[lo:hi]]
+                self._futures += r.client.map(
+                    self._bound, items[lo:hi], before, pure=False, retries=0,
+                    priority=self.priority, key=keys)
+            lo = hi
 
     def completed(self) -> Iterator[tuple[int, Any]]:
         """(item index, result) of every task not yet yielded, as they finish."""
@@ -363,17 +405,24 @@ class Pending:
         self._close()
 
     def cancel(self) -> None:
-        """Cancel what has not run yet (a failed stage leaves no task behind)."""
+        """Cancel what has not run yet and wait for what was running to end: a failed stage
+        leaves no task behind, and none that writes after the job has cleaned up."""
         if self.runner.client is not None:
             left = [f for f in self._futures if not f.done()]
             if left:
                 self.runner.client.cancel(left)
+                self.runner._wait_ended({f.key for f in left})
         self._close()
 
     def _close(self) -> None:
         if self._open:
             self._open = False
             self._stage.__exit__(None, None, None)
+
+
+def _executing_keys(dask_worker: Any) -> list[Any]:
+    """The keys of the tasks a worker runs (cancelled ones included, until they end)."""
+    return [ts.key for ts in dask_worker.state.executing]
 
 
 class _Bound:
@@ -394,23 +443,36 @@ class _Bound:
         self.args = args
         self.kwargs = kwargs
 
-    def __call__(self, item: Any) -> Any:
-        return self.fn(item, *self.args, **self.kwargs)
+    def __call__(self, item: Any, *before: Any) -> Any:
+        return self.fn(item, *before, *self.args, **self.kwargs)
 
     def __reduce__(self) -> tuple[Any, ...]:
         return (_Bound, (self.fn, self.args, self.kwargs))
 
 
-def _compute_local(scheduler: str | None, fn: Callable[[Any], Any], items: list[Any],
-                   advance: Callable[[], None]) -> list[Any]:
+def _compute_local(scheduler: str | None, fn: Callable[..., Any], items: list[Any],
+                   advance: Callable[[], None], after: list[int | None] | None = None,
+                   earlier: Sequence[Any] = ()) -> list[Any]:
     from dask.base import get_scheduler
     from dask.callbacks import Callback
 
     # a plain graph of argument-free calls: Dask walks a delayed call's arguments, and a tile
-    # job's lists and arrays were traversed item by item (1.8 s of a 20 M point run)
+    # job's lists and arrays were traversed item by item (1.8 s of a 20 M point run); with
+    # ``after``, a call takes the result of another (a key here, or one of ``earlier``'s, the
+    # group's results so far, wrapped so that Dask passes it as it is)
     token = uuid.uuid4().hex[:8]
+    first = len(earlier)
     keys = [f"local-{token}-{i}" for i in range(len(items))]
-    graph = {k: (functools.partial(fn, item),) for k, item in zip(keys, items, strict=True)}
+    graph: dict[str, Any] = {}
+    for i, (k, item) in enumerate(zip(keys, items, strict=True)):
+        call = functools.partial(fn, item)
+        a = None if after is None else after[i]
+        if a is None:
+            graph[k] = (call,) if after is None else (call, None)
+        elif a >= first:
+            graph[k] = (call, keys[a - first])
+        else:
+            graph[k] = (functools.partial(call, earlier[a]),)
 
     class _Tick(Callback):
         def _posttask(self, key, result, dsk, state, worker_id):  # noqa: ANN001

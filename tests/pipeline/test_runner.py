@@ -60,6 +60,37 @@ def test_a_task_error_is_raised_as_it_was_raised(runner):
     assert runner.map("sq", slow_square, [7], 0.0) == [49]
 
 
+def link(item: tuple[str, int], before: tuple[str, ...] | None, delay_s: float) -> tuple[str, ...]:
+    """One link of a chain: what the links before it found, and its own item."""
+    name, k = item
+    time.sleep(delay_s * (k % 2))
+    got = () if before is None else before
+    if got and got[-1][0] != name:
+        raise AssertionError(f"{item} was given another chain's result {got}")
+    return (*got, f"{name}{k}")
+
+
+def test_chained_items_take_the_result_of_the_one_before(runner):
+    before = runner.tasks
+    # three chains of different lengths, ordered link by link as the ingest stage does
+    chains = {"a": 4, "b": 1, "c": 3}
+    items, after, index = [], [], {}
+    for k in range(max(chains.values())):
+        for name, n in chains.items():
+            if k < n:
+                index[name, k] = len(items)
+                items.append((name, k))
+                after.append(index[name, k - 1] if k else None)
+    p = runner.submit("link", link, [], 0.02)
+    p.extend(items[:4], after[:4])
+    p.extend(items[4:], after[4:])  # waiting for items of the first call
+    want = [tuple(f"{n}{j}" for j in range(k + 1)) for n, k in items]
+    assert p.result() == want
+    assert runner.tasks - before == len(items)
+    with pytest.raises(ValueError, match="earlier one"):
+        runner.submit("link", link, [], 0.0).extend([("a", 0)], [0])
+
+
 def _worker_environment() -> dict[str, str | None]:
     import os
 

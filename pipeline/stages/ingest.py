@@ -10,6 +10,16 @@ On a cluster the two overlap: scans are numbered in job order, so as soon as a f
 file before it are indexed, the driver creates that file's point arrays and starts its ingest
 tasks while the other files are still being indexed.
 
+Read on, no index (:func:`ingest_link`): on a cluster, a fresh job of at least
+:data:`LINKED_FILES_PER_WORKER` files a worker, each of which looks like one scan to a probe of
+its first MiB (:func:`storage.ptx.probe_ptx`), is not indexed at all. Each file's chunks run as
+a chain of tasks, each parsing its columns from the byte where the task before found them to
+start (its own parse finds where the next task's columns start), so every byte of PTX is read
+once instead of twice; the chains of all files run side by side, chunk 0 of every file first.
+The last task of a file checks that only whitespace follows its scan; where a file holds more
+(another scan, or text the index pass reports as bad input), the job goes back to the index
+pass from scratch once every task has ended, since every later scan's number changes.
+
 With ``slicing`` (every job that goes on to the sections stage), an ingest task also parses the
 halo columns its tile needs (``tasks.slicing.tile_block_range``: one column before, two after),
 slices its columns' wireframe while the points are in memory and stages the tile for the
@@ -18,9 +28,12 @@ sections stage (``pipeline.stages.sections.stage_tile``), which then never reads
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +42,17 @@ from pipeline.plancheck import check_disjoint
 from pipeline.runner import Runner
 from pipeline.stages.sections import TileJob, sections_origin, stage_tile
 from storage.errors import PTXFormatError
-from storage.ptx import ScanHeader, index_ptx, read_columns
+from storage.ptx import (
+    FileProbe,
+    ScanChunk,
+    ScanHeader,
+    TextAfterScan,
+    TruncatedScan,
+    index_ptx,
+    probe_ptx,
+    read_columns,
+    read_columns_from,
+)
 from storage.store import FurnaceStore, registration_origin
 from tasks.slicing import tile_block_range
 
@@ -145,33 +168,190 @@ def ingest_chunk(job: ChunkJob, store_url: str, slicing: Slicing | None) -> Inge
     plan, chunk = job.plan, job.chunk
     h = plan.header
     c0, c1 = h.chunk_columns_range(chunk)
-    origin = registration_origin(h.matrix_array())
     try:
         # the points as the store keeps them (float32 offsets from the scan's origin), and in
         # world metres as those make them again: a tile sliced here and one sliced from
         # points/ agree bit for bit
-        data = read_columns(h, job.lo, job.hi, job.start_byte, job.stop_byte, origin,
+        data = read_columns(h, job.lo, job.hi, job.start_byte, job.stop_byte,
+                            registration_origin(h.matrix_array()),
                             column_offsets=job.column_offsets)
     except PTXFormatError as exc:
-        raise PTXFormatError(exc.path, exc.line, f"{exc.message} (stage ingest: scan {plan.k}, "
-                             f"chunk {chunk}, columns {c0}-{c1 - 1})") from None
-    own = slice(c0 - job.lo, c1 - job.lo)
+        raise _in_chunk(exc, plan.k, chunk, c0, c1) from None
+    return _store_chunk(plan, chunk, job.lo, data, store_url, slicing, job.sections_origin)
+
+
+def _in_chunk(exc: PTXFormatError, k: int, chunk: int, c0: int, c1: int) -> PTXFormatError:
+    return PTXFormatError(exc.path, exc.line, f"{exc.message} (stage ingest: scan {k}, "
+                          f"chunk {chunk}, columns {c0}-{c1 - 1})")
+
+
+def _store_chunk(plan: ScanPlan, chunk: int, lo: int, data: ScanChunk, store_url: str,
+                 slicing: Slicing | None,
+                 origin: tuple[float, float, float] | None) -> IngestResult:
+    """Write the chunk's own columns of ``data`` (columns from ``lo``) and, with ``slicing``,
+    stage its sections tile; mark the task done."""
+    h = plan.header
+    c0, c1 = h.chunk_columns_range(chunk)
+    own = slice(c0 - lo, c1 - lo)
     stored = data.offsets
     assert stored is not None
     store = FurnaceStore.open(store_url, mode="r+")
     store.write_points(plan.k, c0, stored[own], data.intensity[own],
                        None if data.rgb is None else data.rgb[own])
     if slicing is not None:
-        if job.sections_origin is None:
-            raise ValueError(f"ingest task {job.key} stages a sections tile without the "
-                             "sections' origin")
-        stage_tile(store, TileJob(plan.k, chunk, c0, c1, h.columns), data.xyz, job.lo,
-                   slicing.interval_m, slicing.jump_factor, job.sections_origin)
+        if origin is None:
+            raise ValueError(f"ingest task {task_key(plan.k, chunk)} stages a sections tile "
+                             "without the sections' origin")
+        stage_tile(store, TileJob(plan.k, chunk, c0, c1, h.columns), data.xyz, lo,
+                   slicing.interval_m, slicing.jump_factor, origin)
     missing = int(np.isnan(stored[own][..., 0]).sum())
     n_own = (c1 - c0) * h.rows
     result = IngestResult(plan.k, chunk, n_own - missing, missing)
-    store.mark_task_done(STAGE, job.key, {"points": result.points, "missing": result.missing})
+    store.mark_task_done(STAGE, task_key(plan.k, chunk),
+                         {"points": result.points, "missing": result.missing})
     return result
+
+
+# --------------------------------------------------------------------------- read on, no index
+
+
+@dataclass(frozen=True, slots=True)
+class ChunkLink:
+    """One ingest task of a scan read without an index: chunk ``chunk`` of scan ``plan.k``,
+    columns [lo, hi) (the chunk and its slicing halo) parsed from where the task before it in
+    the scan found column ``lo`` to start (the first: the scan's first point line); it finds
+    where column ``next_lo`` (the next task's ``lo``) starts. ``plan.header.chunk_offsets``
+    holds the scan's first point line's byte, then -1 for every chunk: not known yet."""
+
+    plan: ScanPlan
+    chunk: int
+    lo: int
+    hi: int
+    next_lo: int | None
+    line_bytes: float  # the probe's guess of a point line's bytes
+    sections_origin: tuple[float, float, float] | None = None
+
+    @property
+    def key(self) -> str:
+        return task_key(self.plan.k, self.chunk)
+
+
+@dataclass(frozen=True, slots=True)
+class LinkResult:
+    result: IngestResult
+    chunk_start: int  # byte of the chunk's first column
+    chunk_stop: int   # byte after its last column
+    next_start: int | None  # byte of the next task's first column
+    line_bytes: float  # bytes a point line took in this task's columns
+    #: the file's last chunk only: the byte where text other than whitespace follows the scan
+    text_after: int | None = None
+
+
+def ingest_link(link: ChunkLink, before: LinkResult | None, store_url: str,
+                slicing: Slicing | None) -> LinkResult:
+    """:func:`ingest_chunk` for a scan read link after link (one Dask task): the columns are
+    read from where ``before`` (the scan's task before, None for its first) found them to
+    start, about as many bytes as its lines took there."""
+    plan, chunk = link.plan, link.chunk
+    h = plan.header
+    c0, c1 = h.chunk_columns_range(chunk)
+    if before is None:
+        start, per = h.chunk_offsets[0], link.line_bytes
+    else:
+        assert before.next_start is not None
+        start, per = before.next_start, before.line_bytes
+    n_lines = (link.hi - link.lo) * h.rows
+    marks = (c0, c1) if link.next_lo is None else (c0, c1, link.next_lo)
+    origin = registration_origin(h.matrix_array())
+    hint = int(n_lines * per * 1.02) + (64 << 10)
+    after = None
+    try:
+        try:
+            data, found = read_columns_from(h, link.lo, link.hi, start, origin, marks=marks,
+                                            size_hint=hint, to_end=c1 == h.columns)
+        except TextAfterScan as exc:
+            # the columns are whole: the driver numbers the scans again once every task is
+            # done (none is stopped half way)
+            data, found = read_columns_from(h, link.lo, link.hi, start, origin, marks=marks,
+                                            size_hint=hint)
+            after = exc.offset
+    except TruncatedScan:
+        raise  # as the index reports it: the file's scan, not this chunk
+    except PTXFormatError as exc:
+        raise _in_chunk(exc, plan.k, chunk, c0, c1) from None
+    result = _store_chunk(plan, chunk, link.lo, data, store_url, slicing, link.sections_origin)
+    return LinkResult(result, found[c0], found[c1],
+                      None if link.next_lo is None else found[link.next_lo],
+                      (found[link.hi] - start) / n_lines, after)
+
+
+def _links(plans: list[ScanPlan], probes: list[FileProbe],
+           origin: tuple[float, float, float] | None) -> tuple[list[ChunkLink], list[int | None]]:
+    """Every scan's links, chunk after chunk across the scans (so the cluster reads the files
+    side by side), and for each the index of the link before it in its scan."""
+    links: list[ChunkLink] = []
+    after: list[int | None] = []
+    previous: dict[int, int] = {}
+    for chunk in range(max(p.n_chunks for p in plans)):
+        for p, probe in zip(plans, probes, strict=True):
+            if chunk >= p.n_chunks:
+                continue
+            h = p.header
+            ranges = [h.chunk_columns_range(c) for c in (chunk, chunk + 1) if c < p.n_chunks]
+            if origin is not None:
+                ranges = [tile_block_range(a, b, h.columns) for a, b in ranges]
+            (lo, hi), nxt = ranges[0], (ranges[1][0] if len(ranges) > 1 else None)
+            after.append(previous.get(p.k))
+            previous[p.k] = len(links)
+            links.append(ChunkLink(p, chunk, lo, hi, nxt, probe.line_bytes, origin))
+    return links, after
+
+
+def _unindexed(h: ScanHeader, chunk_points: int) -> ScanHeader:
+    """The probe's header regrouped as :func:`regroup` would, its chunks' bytes not known."""
+    per = max(1, min(h.columns, math.ceil(chunk_points / max(h.rows, 1))))
+    n_chunks = -(-h.columns // per)
+    return dataclasses.replace(h, chunk_columns=per,
+                               chunk_offsets=(h.chunk_offsets[0],) + (-1,) * n_chunks)
+
+
+def _run_linked(cfg: JobConfig, store: FurnaceStore, runner: Runner, probes: list[FileProbe],
+                slicing: Slicing | None) -> tuple[list[ScanPlan], list[IngestResult]] | None:
+    """Ingest files of one scan each without indexing them first: each scan's chunks are read
+    one after another, each task from where the one before found it to start. None when a
+    file holds more than its first scan (every task has ended)."""
+    plans = [ScanPlan(k, _unindexed(probe.header, cfg.ingest.chunk_points))
+             for k, probe in enumerate(probes)]
+    for p in plans:
+        _check_plan(p)
+        create_point_arrays(store, [p])
+        store.mark_task_done(STAGE, f"arrays-s{p.k}", _arrays_info(p.header))
+    origin = sections_origin(store) if slicing is not None else None
+    links, after = _links(plans, probes, origin)
+    ingest = runner.submit("ingest", ingest_link, [], store.url, slicing)
+    try:
+        ingest.extend(links, after)
+        done = ingest.result()
+    except BaseException:
+        ingest.cancel()
+        raise
+    if any(r.text_after is not None for r in done):
+        return None
+    starts: dict[int, list[int]] = {p.k: [-1] * (p.n_chunks + 1) for p in plans}
+    by_chunk: dict[tuple[int, int], IngestResult] = {}
+    for link, r in zip(links, done, strict=True):
+        offsets = starts[link.plan.k]
+        offsets[link.chunk], offsets[link.chunk + 1] = r.chunk_start, r.chunk_stop
+        by_chunk[link.plan.k, link.chunk] = r.result
+    plans = [ScanPlan(p.k, dataclasses.replace(p.header, chunk_offsets=tuple(starts[p.k])))
+             for p in plans]
+    return plans, [by_chunk[p.k, c] for p in plans for c in range(p.n_chunks)]
+
+
+def _arrays_info(h: ScanHeader) -> dict[str, object]:
+    """What a scan's arrays hold, in the ledger: a resumed run keeps them only for the same
+    scan (a run that read files link by link numbered them one scan a file)."""
+    return {"source": h.path, "scan_index": h.index}
 
 
 def _check_plan(p: ScanPlan) -> None:
@@ -182,11 +362,48 @@ def _check_plan(p: ScanPlan) -> None:
                    (h.chunk_columns, h.rows, 3), (h.columns, h.rows, 3))
 
 
+#: files a worker at least for a job to be read without an index: each file's chunks are
+#: read one after another, so fewer files than this would leave workers waiting
+LINKED_FILES_PER_WORKER = 2
+
+
 def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
                slicing: Slicing | None = None) -> tuple[list[ScanPlan], list[IngestResult]]:
-    """Index every file and ingest every chunk; on a resumed run, only the chunks no earlier
-    run finished. Returns the scans (in job order) and one result per chunk."""
+    """Ingest every chunk of every scan; on a resumed run, only the chunks no earlier run
+    finished. Returns the scans (in job order) and one result per chunk.
+
+    On a cluster, a fresh job of enough files that each look like one scan
+    (:meth:`storage.ptx.FileProbe.one_scan_likely`) is read without an index pass: each task
+    finds where the next one starts (:func:`ingest_link`), so every byte is read once. A file
+    that turns out to hold more (:class:`storage.ptx.TextAfterScan` at its scan's end) sends
+    the job back to the index pass, from scratch.
+    """
     done = store.done_tasks(STAGE)
+    if runner.distributed and not done and \
+            len(cfg.scans) >= LINKED_FILES_PER_WORKER * runner.n_workers:
+        probes = _probe(cfg.scans)
+        if all(p.one_scan_likely() for p in probes):
+            linked = _run_linked(cfg, store, runner, probes, slicing)
+            if linked is not None:
+                return linked
+            # another scan (or text that is not one) after a file's first: the scans are
+            # numbered again, with the index, and every chunk read again
+            store.clear_ledger(STAGE)
+            store.remove_staging("sections")
+            done = {}
+    return _run_indexed(cfg, store, runner, done, slicing)
+
+
+def _probe(paths: Sequence[str]) -> list[FileProbe]:
+    """The start of every file, read side by side (a few small reads of each)."""
+    with concurrent.futures.ThreadPoolExecutor(min(8, len(paths))) as pool:
+        return list(pool.map(probe_ptx, paths))
+
+
+def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict[str, Any],
+                 slicing: Slicing | None) -> tuple[list[ScanPlan], list[IngestResult]]:
+    """Index every file, then ingest every chunk not in ``done``: on a cluster, a file's
+    chunks start as soon as it and every file before it are indexed."""
     index = runner.submit("index", _index_file, list(cfg.scans))
     ingest = runner.submit("ingest", ingest_chunk, [], store.url, slicing)
     try:
@@ -205,10 +422,11 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
                     _check_plan(p)
                     plans.append(p)
                     marker = f"arrays-s{p.k}"
-                    fresh_arrays = marker not in done
-                    if fresh_arrays:  # new (or torn) arrays: every chunk of the scan is written
+                    # new (torn, or another scan's) arrays: every chunk of the scan is written
+                    fresh_arrays = done.get(marker) not in ({}, _arrays_info(h))
+                    if fresh_arrays:
                         create_point_arrays(store, [p])
-                        store.mark_task_done(STAGE, marker, {})
+                        store.mark_task_done(STAGE, marker, _arrays_info(h))
                     if slicing is not None and origin is None:
                         origin = sections_origin(store)  # read once here, not in every task
                     jobs = chunk_jobs(p, h, origin)

@@ -43,6 +43,8 @@ __all__ = ["ALIGN", "DIRECT_BLOCK", "PendingRead", "RangeReader", "aligned_buffe
 ALIGN = 4096
 #: bytes read at most in one run of cached or uncached pages
 DIRECT_BLOCK = 8 << 20
+#: bytes of the first run a range is read in (the caller waits for them before it can start)
+FIRST_BLOCK = 1 << 20
 #: cached runs shorter than this are read directly with the pages around them
 MIN_CACHED_RUN = 1 << 20
 
@@ -154,7 +156,8 @@ class RangeReader:
         got = 0
         while got < n:
             pos = offset + got
-            stop = min(offset + n, pos + DIRECT_BLOCK)
+            # a short first block: the parse of a range starts as soon as its first bytes come
+            stop = min(offset + n, pos + (FIRST_BLOCK if got == 0 else DIRECT_BLOCK))
             cached, stop = self._run(pos, stop)
             if cached is None:  # no residency here: the rest as any file is read
                 return got + self._buffered(mv, got, n, offset, progress)

@@ -568,6 +568,9 @@ def read_scan(header: ScanHeader) -> ScanChunk:
 
 #: bytes of whole chunks parsed at once while the bytes after them are read
 PARSE_PIECE_BYTES = 4 << 20
+#: bytes of the first piece of a read on (:func:`read_columns_from`): the parse waits for
+#: them (``storage.localread.FIRST_BLOCK``)
+FIRST_PIECE_BYTES = 1 << 20
 
 
 def _pieces(header: ScanHeader, c_from: int, c_to: int) -> list[tuple[int, int]]:
@@ -764,7 +767,7 @@ def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
         buf = aligned_buffer(max(size, 1), base)
         pending = ranges.start(buf, base)
         try:
-            want = min(PARSE_PIECE_BYTES, buf.size)
+            want = min(FIRST_PIECE_BYTES, buf.size)
             while True:
                 while t < len(targets) and done == targets[t]:
                     found[wanted[t]] = base + pos

@@ -66,12 +66,13 @@ def slicing_kernel(store_url: str) -> float:
     numba.set_num_threads(1)
     store = FurnaceStore.open(store_url)
     columns, rows, _ = store.scan_shape(0)
-    block = store.read_xyz(0, 0, min(columns, 2000))
-    slice_grid(block[:10])
+    # as the ingest tasks slice: the stored float32 offsets and their origin
+    block, origin = store.read_point_offsets(0, 0, min(columns, 2000))
+    slice_grid(block[:10], origin=origin)
     times = []
     for _ in range(3):
         t0 = time.perf_counter()
-        slice_grid(block)
+        slice_grid(block, origin=origin)
         times.append(time.perf_counter() - t0)
     return block.shape[0] * block.shape[1] / median(times)
 

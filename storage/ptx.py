@@ -133,7 +133,8 @@ class ScanHeader:
 class ScanChunk:
     """Whole columns ``[c0, c1)`` of one scan in world coordinates."""
 
-    xyz: np.ndarray  #: (ncols, rows, 3) float64 world metres, NaN where missing
+    #: (ncols, rows, 3) float64 world metres, NaN where missing (None: read as offsets alone)
+    xyz: np.ndarray | None
     intensity: np.ndarray  #: (ncols, rows) float32, NaN where missing
     rgb: np.ndarray | None  #: (ncols, rows, 3) uint8 when the scan has 7 values a line
     columns: tuple[int, int]
@@ -519,7 +520,7 @@ def read_chunk(header: ScanHeader, chunk: int) -> ScanChunk:
 
 def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
                  stop_byte: int, origin: Sequence[float] | None = None, *,
-                 column_offsets: Sequence[int] | None = None) -> ScanChunk:
+                 column_offsets: Sequence[int] | None = None, world: bool = True) -> ScanChunk:
     """Read and parse columns ``[c0, c1)`` of a scan, given their byte range.
 
     For a read that does not follow the header's chunks (a chunk with halo columns of its
@@ -537,7 +538,8 @@ def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
         An empty or out-of-range column range, or column offsets that do not fit it.
 
     With ``origin``, the points also come as float32 offsets from it (``ScanChunk.offsets``,
-    as the store keeps them) and ``xyz`` is what those offsets make again.
+    as the store keeps them) and ``xyz`` is what those offsets make again; without ``world``
+    (with ``origin`` only), as the offsets alone (``xyz`` None: 10 % less parse time).
     """
     if not 0 <= c0 < c1 <= header.columns:
         raise ValueError(f"columns [{c0}, {c1}) are not inside the {header.columns} columns of "
@@ -556,7 +558,7 @@ def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
                                  data_line=header.data_line + c0 * header.rows,
                                  chunk_offsets=offsets)
     with _ranges(header.path) as ranges:
-        out = _read_chunks(ranges, window, 0, window.n_chunks, origin)
+        out = _read_chunks(ranges, window, 0, window.n_chunks, origin, world)
     return ScanChunk(out.xyz, out.intensity, out.rgb, (c0, c1), out.offsets)
 
 
@@ -585,7 +587,7 @@ def _pieces(header: ScanHeader, c_from: int, c_to: int) -> list[tuple[int, int]]
 
 
 def _read_chunks(ranges: Any, header: ScanHeader, c_from: int, c_to: int,
-                 origin: Sequence[float] | None = None) -> ScanChunk:
+                 origin: Sequence[float] | None = None, world: bool = True) -> ScanChunk:
     """Chunks ``[c_from, c_to)``, read in a thread while the chunks that have come are parsed
     (in runs of :func:`_pieces`)."""
     start = header.chunk_offsets[c_from]
@@ -599,7 +601,7 @@ def _read_chunks(ranges: Any, header: ScanHeader, c_from: int, c_to: int,
     buf = aligned_buffer(stop - start, start)
     pending = ranges.start(buf, start)
     try:
-        parsed = empty_points(n_lines, header.n_values, o is not None)
+        parsed = empty_points(n_lines, header.n_values, o is not None, world=world)
         for a, b in _pieces(header, c_from, c_to):
             lo, hi = header.chunk_offsets[a] - start, header.chunk_offsets[b] - start
             n = pending.wait(hi)
@@ -621,7 +623,7 @@ def _read_chunks(ranges: Any, header: ScanHeader, c_from: int, c_to: int,
         pending.stop()
     shape = (c1 - c0, header.rows)
     return ScanChunk(
-        xyz=parsed.xyz.reshape(*shape, 3),
+        xyz=None if parsed.xyz is None else parsed.xyz.reshape(*shape, 3),
         intensity=parsed.intensity.reshape(shape),
         rgb=None if parsed.rgb is None else parsed.rgb.reshape(*shape, 3),
         columns=(c0, c1),
@@ -715,8 +717,8 @@ class TextAfterScan(Exception):
 
 def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
                       origin: Sequence[float] | None = None, *, marks: Sequence[int] = (),
-                      size_hint: int | None = None,
-                      to_end: bool = False) -> tuple[ScanChunk, dict[int, int]]:
+                      size_hint: int | None = None, to_end: bool = False,
+                      world: bool = True) -> tuple[ScanChunk, dict[int, int]]:
     """Read and parse columns ``[c0, c1)`` of a scan from ``start_byte`` (where column ``c0``
     starts), finding where they end as they are parsed: no index needed.
 
@@ -732,6 +734,8 @@ def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
     to_end : bool
         Columns up to the scan's last (``c1 == header.columns``): check that only whitespace
         follows them to the end of the file.
+    world : bool
+        As :func:`read_columns`'s.
 
     Returns
     -------
@@ -759,7 +763,7 @@ def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
     first_line = header.data_line + c0 * rows
     o = None if origin is None else np.asarray(origin, np.float64)
     m = header.matrix_array()
-    parsed = empty_points(n_lines, header.n_values, o is not None)
+    parsed = empty_points(n_lines, header.n_values, o is not None, world=world)
     found: dict[int, int] = {}
     size = int(size_hint) if size_hint else n_lines * 64
     with _ranges(header.path) as ranges:
@@ -817,7 +821,7 @@ def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
             pending.stop()
     shape = (c1 - c0, rows)
     chunk = ScanChunk(
-        xyz=parsed.xyz.reshape(*shape, 3),
+        xyz=None if parsed.xyz is None else parsed.xyz.reshape(*shape, 3),
         intensity=parsed.intensity.reshape(shape),
         rgb=None if parsed.rgb is None else parsed.rgb.reshape(*shape, 3),
         columns=(c0, c1),

@@ -154,8 +154,9 @@ def _point_ok(p: np.ndarray, j: int) -> bool:
 
 
 @ngjit
-def _plane_floors(p: np.ndarray, h: float, inv_h: float, out: np.ndarray) -> bool:
-    """K(z) = max{k : k * h <= z} of each point of column view p into out (_MISSING if missing).
+def _plane_floors(p: np.ndarray, h: float, inv_h: float, out: np.ndarray, o: np.ndarray) -> bool:
+    """K(z) = max{k : k * h <= z} of each point of column view p into out (_MISSING if missing),
+    z the world height ``o[2] + p[j, 2]`` (p: offsets from ``o``, or world metres and o = 0).
 
     Returns True when a valid point has |z| / h >= 2**50 (out is then meaningless). Below that
     bound floor(z * inv_h) is within one of K (the rounding of z * inv_h and of k * h are each
@@ -163,10 +164,11 @@ def _plane_floors(p: np.ndarray, h: float, inv_h: float, out: np.ndarray) -> boo
     the same test as the plane rule, float(k) * h <= z, and no branch, so the loop vectorises.
     """
     bad = False
+    o2 = o[2]
     for j in range(p.shape[0]):
         x = p[j, 0]
         y = p[j, 1]
-        z = p[j, 2]
+        z = o2 + p[j, 2]
         ok = (x - x) + (y - y) + (z - z) == 0.0  # all three finite (inf - inf and NaN are NaN)
         q = z * inv_h
         bad |= ok & (abs(q) >= _MAX_PLANE_INDEX)
@@ -178,11 +180,12 @@ def _plane_floors(p: np.ndarray, h: float, inv_h: float, out: np.ndarray) -> boo
 
 
 @ngjit
-def _len2(p: np.ndarray, i: int, q: np.ndarray, j: int) -> float:
-    """Squared distance between point i of column view p and point j of q."""
-    dx = q[j, 0] - p[i, 0]
-    dy = q[j, 1] - p[i, 1]
-    dz = q[j, 2] - p[i, 2]
+def _len2(p: np.ndarray, i: int, q: np.ndarray, j: int, o: np.ndarray) -> float:
+    """Squared distance between point i of column view p and point j of q (world metres: each
+    coordinate ``o[k] + p[i, k]`` first, as the points' world values are)."""
+    dx = (o[0] + q[j, 0]) - (o[0] + p[i, 0])
+    dy = (o[1] + q[j, 1]) - (o[1] + p[i, 1])
+    dz = (o[2] + q[j, 2]) - (o[2] + p[i, 2])
     return dx * dx + dy * dy + dz * dz
 
 
@@ -201,14 +204,14 @@ def _is_jump(e2: float, n1: float, n2: float, f2: float) -> bool:
 
 
 @ngjit
-def _emit(p, i, q, j, k_p, k_q, h, c, n, out_xyz, out_plane, out_col):  # noqa: ANN001
+def _emit(p, i, q, j, k_p, k_q, h, c, n, out_xyz, out_plane, out_col, o):  # noqa: ANN001
     """Write the crossings of edge (p[i], q[j]) from row n on; return the next free row."""
-    xa = p[i, 0]
-    ya = p[i, 1]
-    za = p[i, 2]
-    dx = q[j, 0] - xa
-    dy = q[j, 1] - ya
-    dz = q[j, 2] - za
+    xa = o[0] + p[i, 0]
+    ya = o[1] + p[i, 1]
+    za = o[2] + p[i, 2]
+    dx = (o[0] + q[j, 0]) - xa
+    dy = (o[1] + q[j, 1]) - ya
+    dz = (o[2] + q[j, 2]) - za
     for k in range(min(k_p, k_q) + 1, max(k_p, k_q) + 1):
         zk = k * h
         t = (zk - za) / dz
@@ -223,7 +226,7 @@ def _emit(p, i, q, j, k_p, k_q, h, c, n, out_xyz, out_plane, out_col):  # noqa: 
 
 @ngjit
 def _slice_column(block, b, c, total, h, f2, kc, kn, fill, start,  # noqa: ANN001
-                  out_xyz, out_plane, out_col):
+                  out_xyz, out_plane, out_col, o):
     """Count (fill=False) or write (fill=True) the crossings of column c (block column b).
 
     kc and kn hold the plane floors of columns c and c + 1 (see ``_plane_floors``). Returns the
@@ -248,38 +251,38 @@ def _slice_column(block, b, c, total, h, f2, kc, kn, fill, start,  # noqa: ANN00
         if j + 1 < rows:
             k_b = kc[j + 1]
             if k_b != k_a and k_b != _MISSING:
-                e2 = _len2(col, j, col, j + 1)
+                e2 = _len2(col, j, col, j + 1, o)
                 n1 = -1.0
                 if j >= 1 and kc[j - 1] != _MISSING:
-                    n1 = _len2(col, j - 1, col, j)
+                    n1 = _len2(col, j - 1, col, j, o)
                 n2 = -1.0
                 if j + 2 < rows and kc[j + 2] != _MISSING:
-                    n2 = _len2(col, j + 1, col, j + 2)
+                    n2 = _len2(col, j + 1, col, j + 2, o)
                 if not _is_jump(e2, n1, n2, f2):
                     if fill:
                         if n + abs(k_b - k_a) > cap:
                             return -1
                         n = _emit(col, j, col, j + 1, k_a, k_b, h, c, n,
-                                  out_xyz, out_plane, out_col)
+                                  out_xyz, out_plane, out_col, o)
                     else:
                         n += abs(k_b - k_a)
         # horizontal edge (c, j)-(c+1, j)
         if has_next:
             k_h = kn[j]
             if k_h != k_a and k_h != _MISSING:
-                e2 = _len2(col, j, nxt, j)
+                e2 = _len2(col, j, nxt, j, o)
                 n1 = -1.0
                 if has_left and _point_ok(left, j):
-                    n1 = _len2(left, j, col, j)
+                    n1 = _len2(left, j, col, j, o)
                 n2 = -1.0
                 if has_right2 and _point_ok(right2, j):
-                    n2 = _len2(nxt, j, right2, j)
+                    n2 = _len2(nxt, j, right2, j, o)
                 if not _is_jump(e2, n1, n2, f2):
                     if fill:
                         if n + abs(k_h - k_a) > cap:
                             return -1
                         n = _emit(col, j, nxt, j, k_a, k_h, h, c, n,
-                                  out_xyz, out_plane, out_col)
+                                  out_xyz, out_plane, out_col, o)
                     else:
                         n += abs(k_h - k_a)
     return n - start
@@ -287,7 +290,7 @@ def _slice_column(block, b, c, total, h, f2, kc, kn, fill, start,  # noqa: ANN00
 
 @ngjit
 def _slice_chunk(block, b0, c0, i0, i1, total, h, inv_h, f2, fill, counts, starts,  # noqa: ANN001
-                 out_xyz, out_plane, out_col):
+                 out_xyz, out_plane, out_col, o):
     """Owned columns c0 + i0 ... c0 + i1 - 1 in order, each column's plane floors found once.
 
     Count pass (fill=False): counts[i] = crossings of column c0 + i, or -1 when a point of the
@@ -296,23 +299,23 @@ def _slice_chunk(block, b0, c0, i0, i1, total, h, inv_h, f2, fill, counts, start
     rows = block.shape[1]
     kc = np.empty(rows, np.int64)
     kn = np.empty(rows, np.int64)
-    bad = _plane_floors(block[b0 + i0], h, inv_h, kc)
+    bad = _plane_floors(block[b0 + i0], h, inv_h, kc, o)
     for i in range(i0, i1):
         c = c0 + i
         if c + 1 < total:
-            bad |= _plane_floors(block[b0 + i + 1], h, inv_h, kn)
+            bad |= _plane_floors(block[b0 + i + 1], h, inv_h, kn, o)
         if bad:
             counts[i] = -1
             return
         n = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, fill,
-                          starts[i] if fill else 0, out_xyz, out_plane, out_col)
+                          starts[i] if fill else 0, out_xyz, out_plane, out_col, o)
         if not fill:
             counts[i] = n
         kc, kn = kn, kc
 
 
 @ngjit_parallel
-def _count_sections(block, b0, c0, n_owned, total, h, inv_h, f2, counts):  # noqa: ANN001
+def _count_sections(block, b0, c0, n_owned, total, h, inv_h, f2, counts, o):  # noqa: ANN001
     """Crossings of each owned column into counts (-1: z out of range), chunks in parallel."""
     out_xyz = np.empty((0, 3))
     out_plane = np.empty(0, np.int64)
@@ -320,21 +323,21 @@ def _count_sections(block, b0, c0, n_owned, total, h, inv_h, f2, counts):  # noq
     n_chunks = (n_owned + _CHUNK - 1) // _CHUNK
     for ch in nb.prange(n_chunks):
         _slice_chunk(block, b0, c0, ch * _CHUNK, min(ch * _CHUNK + _CHUNK, n_owned), total, h,
-                     inv_h, f2, False, counts, counts, out_xyz, out_plane, out_col)
+                     inv_h, f2, False, counts, counts, out_xyz, out_plane, out_col, o)
 
 
 @ngjit_parallel
 def _fill_sections(block, b0, c0, n_owned, total, h, inv_h, f2, starts,  # noqa: ANN001
-                   out_xyz, out_plane, out_col):
+                   out_xyz, out_plane, out_col, o):
     """Write each owned column's crossings from its start row on, chunks in parallel."""
     n_chunks = (n_owned + _CHUNK - 1) // _CHUNK
     for ch in nb.prange(n_chunks):
         _slice_chunk(block, b0, c0, ch * _CHUNK, min(ch * _CHUNK + _CHUNK, n_owned), total, h,
-                     inv_h, f2, True, starts, starts, out_xyz, out_plane, out_col)
+                     inv_h, f2, True, starts, starts, out_xyz, out_plane, out_col, o)
 
 
 @ngjit
-def _slice_sequential(block, b0, c0, n_owned, total, h, inv_h, f2, cap):  # noqa: ANN001
+def _slice_sequential(block, b0, c0, n_owned, total, h, inv_h, f2, cap, o):  # noqa: ANN001
     """One pass column by column on one thread: each column's plane floors found once and its
     crossings written straight into outputs that grow by doubling from ``cap`` rows (a column
     that would overflow them is written again after they grew). Returns (xyz, plane, column, n,
@@ -345,16 +348,16 @@ def _slice_sequential(block, b0, c0, n_owned, total, h, inv_h, f2, cap):  # noqa
     out_col = np.empty(cap, np.int32)
     kc = np.empty(rows, np.int64)
     kn = np.empty(rows, np.int64)
-    bad = _plane_floors(block[b0], h, inv_h, kc)
+    bad = _plane_floors(block[b0], h, inv_h, kc, o)
     n = 0
     for i in range(n_owned):
         c = c0 + i
         if c + 1 < total:
-            bad |= _plane_floors(block[b0 + i + 1], h, inv_h, kn)
+            bad |= _plane_floors(block[b0 + i + 1], h, inv_h, kn, o)
         if bad:
             return out_xyz, out_plane, out_col, n, i
         m = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, True, n,
-                          out_xyz, out_plane, out_col)
+                          out_xyz, out_plane, out_col, o)
         while m < 0:  # the outputs were full: grow them, and write the column again
             grown = 2 * out_plane.shape[0] + rows
             xyz2 = np.empty((grown, 3))
@@ -365,7 +368,7 @@ def _slice_sequential(block, b0, c0, n_owned, total, h, inv_h, f2, cap):  # noqa
             col2[:n] = out_col[:n]
             out_xyz, out_plane, out_col = xyz2, plane2, col2
             m = _slice_column(block, b0 + i, c, total, h, f2, kc, kn, True, n,
-                              out_xyz, out_plane, out_col)
+                              out_xyz, out_plane, out_col, o)
         n += m
         kc, kn = kn, kc
     return out_xyz, out_plane, out_col, n, -1
@@ -412,6 +415,7 @@ def slice_grid(
     owned: tuple[int, int] | None = None,
     block_start: int = 0,
     total_columns: int | None = None,
+    origin: Sequence[float] | None = None,
 ) -> Sections:
     """Section points of a scan grid's wireframe with the planes z = k * interval_m.
 
@@ -420,7 +424,10 @@ def slice_grid(
     block : np.ndarray
         (m, rows, 3) world metres, the grid columns [block_start, block_start + m); NaN (any
         non-finite coordinate) marks a missing point. Float arrays are converted to C-contiguous
-        float64 (no copy when already so).
+        float64 (no copy when already so). With ``origin``: float32 offsets from it, as the
+        store keeps points (each point is then ``origin + float64(offset)``, computed as the
+        kernel reads it: the same sections as from those world points, bit for bit, without
+        the float64 block).
     interval_m : float
         Plane spacing h, metres (> 0).
     jump_factor : float
@@ -433,6 +440,8 @@ def slice_grid(
         Absolute grid column of ``block[0]``.
     total_columns : int, optional
         Columns of the whole grid. Default: ``block_start + m`` (the block reaches the end).
+    origin : (3,) floats, optional
+        World metres the offsets of ``block`` are from.
 
     Returns
     -------
@@ -452,7 +461,14 @@ def slice_grid(
         raise TypeError(f"block must hold floats (world metres), not {arr.dtype}")
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise ValueError(f"block must have shape (columns, rows, 3), not {arr.shape}")
-    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if origin is None:
+        arr = np.ascontiguousarray(arr, dtype=np.float64)
+        o = np.zeros(3)
+    else:
+        arr = np.ascontiguousarray(arr, dtype=np.float32)
+        o = np.asarray(origin, dtype=np.float64).reshape(3)
+        if not np.isfinite(o).all():
+            raise ValueError(f"origin must be finite world metres, not {origin!r}")
     h = float(interval_m)
     if not (math.isfinite(h) and h > 0.0):
         raise ValueError(f"interval_m must be a positive number of metres, not {interval_m!r}")
@@ -487,12 +503,12 @@ def slice_grid(
         # tile 60 -> 30-33 ms against the two passes); the outputs start at half the grid
         # points (the simulated furnaces give 30-50 %) and grow when a tile gives more
         out_xyz, out_plane, out_col, n, bad_i = _slice_sequential(
-            arr, b0, c0, n_owned, total, h, inv_h, f2, n_owned * rows // 2 + 1024)
+            arr, b0, c0, n_owned, total, h, inv_h, f2, n_owned * rows // 2 + 1024, o)
         if bad_i >= 0:
             _raise_far(c0 + int(bad_i), h)
         return Sections(out_xyz[:n], out_plane[:n], out_col[:n])
     counts = np.zeros(n_owned, np.int64)
-    _count_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, counts)
+    _count_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, counts, o)
     bad = np.flatnonzero(counts < 0)
     if bad.size:
         _raise_far(c0 + int(bad[0]), h)
@@ -504,7 +520,7 @@ def slice_grid(
     out_col = np.empty(n, np.int32)
     if n:
         _fill_sections(arr, b0, c0, n_owned, total, h, inv_h, f2, starts, out_xyz, out_plane,
-                       out_col)
+                       out_col, o)
     return Sections(out_xyz, out_plane, out_col)
 
 

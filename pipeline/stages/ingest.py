@@ -169,12 +169,12 @@ def ingest_chunk(job: ChunkJob, store_url: str, slicing: Slicing | None) -> Inge
     h = plan.header
     c0, c1 = h.chunk_columns_range(chunk)
     try:
-        # the points as the store keeps them (float32 offsets from the scan's origin), and in
-        # world metres as those make them again: a tile sliced here and one sliced from
-        # points/ agree bit for bit
+        # the points as the store keeps them (float32 offsets from the scan's origin), which
+        # the slicing takes as they are: a tile sliced here and one sliced from points/ agree
+        # bit for bit
         data = read_columns(h, job.lo, job.hi, job.start_byte, job.stop_byte,
                             registration_origin(h.matrix_array()),
-                            column_offsets=job.column_offsets)
+                            column_offsets=job.column_offsets, world=False)
     except PTXFormatError as exc:
         raise _in_chunk(exc, plan.k, chunk, c0, c1) from None
     return _store_chunk(plan, chunk, job.lo, data, store_url, slicing, job.sections_origin)
@@ -202,8 +202,9 @@ def _store_chunk(plan: ScanPlan, chunk: int, lo: int, data: ScanChunk, store_url
         if origin is None:
             raise ValueError(f"ingest task {task_key(plan.k, chunk)} stages a sections tile "
                              "without the sections' origin")
-        stage_tile(store, TileJob(plan.k, chunk, c0, c1, h.columns), data.xyz, lo,
-                   slicing.interval_m, slicing.jump_factor, origin)
+        stage_tile(store, TileJob(plan.k, chunk, c0, c1, h.columns), stored, lo,
+                   slicing.interval_m, slicing.jump_factor, origin,
+                   registration_origin(h.matrix_array()))
     missing = int(np.isnan(stored[own][..., 0]).sum())
     n_own = (c1 - c0) * h.rows
     result = IngestResult(plan.k, chunk, n_own - missing, missing)
@@ -268,12 +269,13 @@ def ingest_link(link: ChunkLink, before: LinkResult | None, store_url: str,
     try:
         try:
             data, found = read_columns_from(h, link.lo, link.hi, start, origin, marks=marks,
-                                            size_hint=hint, to_end=c1 == h.columns)
+                                            size_hint=hint, to_end=c1 == h.columns,
+                                            world=False)
         except TextAfterScan as exc:
             # the columns are whole: the driver numbers the scans again once every task is
             # done (none is stopped half way)
             data, found = read_columns_from(h, link.lo, link.hi, start, origin, marks=marks,
-                                            size_hint=hint)
+                                            size_hint=hint, world=False)
             after = exc.offset
     except TruncatedScan:
         raise  # as the index reports it: the file's scan, not this chunk

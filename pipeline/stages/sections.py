@@ -65,14 +65,16 @@ def plan_tiles(store: FurnaceStore) -> list[TileJob]:
 
 
 def stage_tile(store: FurnaceStore, job: TileJob, block: np.ndarray, block_start: int,
-               interval_m: float, jump_factor: float,
-               origin: tuple[float, float, float]) -> TileResult:
+               interval_m: float, jump_factor: float, origin: tuple[float, float, float],
+               block_origin: Sequence[float]) -> TileResult:
     """Slice the tile's columns of ``block`` (grid columns from ``block_start``, covering
-    ``tile_block_range``) and stage its section points sorted by plane, as float32 offsets from
-    ``origin`` (:func:`sections_origin`), with their per-plane counts and the origin as the
-    staged piece's meta (what a resumed or the next stage reads back)."""
+    ``tile_block_range``: float32 offsets from ``block_origin``, as its scan's points are
+    stored) and stage its section points sorted by plane, as float32 offsets from ``origin``
+    (:func:`sections_origin`), with their per-plane counts and the origin as the staged
+    piece's meta (what a resumed or the next stage reads back)."""
     sec = slice_grid(block, interval_m=interval_m, jump_factor=jump_factor,
-                     owned=(job.c0, job.c1), block_start=block_start, total_columns=job.columns)
+                     owned=(job.c0, job.c1), block_start=block_start, total_columns=job.columns,
+                     origin=block_origin)
     offsets, counts, k_min = sort_offsets_by_plane(sec, origin)
     grid_points = int((job.c1 - job.c0) * block.shape[1])
     store.write_staged(job.key, {"xyz": offsets}, counts,
@@ -87,8 +89,9 @@ def slice_tile(job: TileJob, store_url: str, interval_m: float,
     did not slice)."""
     store = FurnaceStore.open(store_url, mode="r+")
     lo, hi = tile_block_range(job.c0, job.c1, job.columns)
-    block = store.read_xyz(job.k, lo, hi)
-    result = stage_tile(store, job, block, lo, interval_m, jump_factor, sections_origin(store))
+    block, block_origin = store.read_point_offsets(job.k, lo, hi)
+    result = stage_tile(store, job, block, lo, interval_m, jump_factor, sections_origin(store),
+                        block_origin)
     store.mark_task_done(STAGE, _slice_key(job), _tile_info(result))
     return result
 

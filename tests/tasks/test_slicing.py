@@ -483,9 +483,30 @@ def test_one_pass_outputs_grow_past_their_first_size() -> None:
 
     xyz = _wall_grid(np.random.default_rng(9), cols=30, rows=21)
     ref = slice_grid_naive(xyz, H, 4.0)
-    out_xyz, plane, column, n, bad = _slice_sequential(xyz, 0, 0, 30, 30, H, 1.0 / H, 16.0, 1)
+    out_xyz, plane, column, n, bad = _slice_sequential(xyz, 0, 0, 30, 30, H, 1.0 / H, 16.0, 1,
+                                                       np.zeros(3))
     assert bad == -1 and n == ref[1].size > 100
     assert out_xyz.shape[0] >= n
     assert np.array_equal(out_xyz[:n], ref[0])
     assert np.array_equal(plane[:n], ref[1])
     assert np.array_equal(column[:n], ref[2])
+
+
+@pytest.mark.parametrize("numba_threads", [1, 2], indirect=True)
+def test_offsets_from_an_origin_slice_as_their_world_points(numba_threads: int) -> None:
+    """float32 offsets with their origin (how the store keeps points) give the sections of the
+    world points they make, ``origin + float64(offset)``, bit for bit: whole, and as tiles."""
+    rng = np.random.default_rng(12)
+    origin = (637012.24, 849028.31, 431.66)
+    world = _wall_grid(rng, cols=40, rows=33) + np.array(origin)
+    offsets = (world - np.array(origin)).astype(np.float32)
+    made = np.array(origin) + offsets.astype(np.float64)
+    assert not np.array_equal(made, world, equal_nan=True)  # the float32 rounding shows
+    _assert_same(slice_grid(offsets, origin=origin), slice_grid(made))
+    for c0, c1 in [(0, 7), (7, 30), (30, 40)]:
+        lo, hi = tile_block_range(c0, c1, 40)
+        _assert_same(slice_grid(offsets[lo:hi], owned=(c0, c1), block_start=lo, total_columns=40,
+                                origin=origin),
+                     slice_grid(made[lo:hi], owned=(c0, c1), block_start=lo, total_columns=40))
+    with pytest.raises(ValueError, match="origin must be finite"):
+        slice_grid(offsets, origin=(np.nan, 0.0, 0.0))

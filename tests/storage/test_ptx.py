@@ -630,3 +630,25 @@ def test_read_columns_from_names_the_line_of_a_bad_token(tmp_path: Path, monkeyp
         _read_on(path, 8, hint=300)
     assert e.value.line == bad
     assert e.value.message == "'4,5' is not a number"
+
+
+def test_offsets_alone_are_the_offsets_of_a_world_read(tmp_path: Path) -> None:
+    """``world=False`` parses the same offsets, intensities and colours, without xyz."""
+    rng = np.random.default_rng(13)
+    path = str(tmp_path / "alone.ptx")
+    write_ptx(path, [_random_scan(rng, 30, 11, True)])
+    (h,) = index_ptx(path, 1)
+    origin = (637000.0, 849000.0, 430.0)
+    off = h.chunk_offsets
+    both = read_columns(h, 2, 20, off[2], off[20], origin, column_offsets=off[2:21])
+    alone = read_columns(h, 2, 20, off[2], off[20], origin, column_offsets=off[2:21],
+                         world=False)
+    on, _ = read_columns_from(h, 2, 20, off[2], origin, world=False)
+    assert both.xyz is not None and alone.xyz is None and on.xyz is None
+    for got in (alone, on):
+        np.testing.assert_array_equal(got.offsets, both.offsets)
+        np.testing.assert_array_equal(got.intensity, both.intensity)
+        np.testing.assert_array_equal(got.rgb, both.rgb)
+    np.testing.assert_array_equal(np.array(origin) + both.offsets.astype(np.float64), both.xyz)
+    with pytest.raises(ValueError, match="need offsets"):
+        read_columns(h, 2, 20, off[2], off[20], world=False)

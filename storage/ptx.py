@@ -41,6 +41,7 @@ from storage.errors import PTXFormatError
 from storage.localread import RangeReader, aligned_buffer, readinto_at
 from tasks.textparse import (
     ERR_LINE_COUNT,
+    ParsedPoints,
     PointFormatError,
     TextParseError,
     empty_points,
@@ -621,7 +622,12 @@ def _read_chunks(ranges: Any, header: ScanHeader, c_from: int, c_to: int,
                                      message) from None
     finally:
         pending.stop()
-    shape = (c1 - c0, header.rows)
+    return _as_columns(parsed, c0, c1, header.rows)
+
+
+def _as_columns(parsed: ParsedPoints, c0: int, c1: int, rows: int) -> ScanChunk:
+    """Parsed lines of columns ``[c0, c1)`` shaped as those columns."""
+    shape = (c1 - c0, rows)
     return ScanChunk(
         xyz=None if parsed.xyz is None else parsed.xyz.reshape(*shape, 3),
         intensity=parsed.intensity.reshape(shape),
@@ -819,15 +825,7 @@ def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
                 pending = _check_rest(ranges, header.path, buf, base, pos, pending)
         finally:
             pending.stop()
-    shape = (c1 - c0, rows)
-    chunk = ScanChunk(
-        xyz=None if parsed.xyz is None else parsed.xyz.reshape(*shape, 3),
-        intensity=parsed.intensity.reshape(shape),
-        rgb=None if parsed.rgb is None else parsed.rgb.reshape(*shape, 3),
-        columns=(c0, c1),
-        offsets=None if parsed.offsets is None else parsed.offsets.reshape(*shape, 3),
-    )
-    return chunk, found
+    return _as_columns(parsed, c0, c1, rows), found
 
 
 def _check_rest(ranges: Any, path: str, buf: np.ndarray, base: int, pos: int,

@@ -114,10 +114,15 @@ def regroup(header: ScanHeader, chunk_points: int) -> ScanHeader:
     """The same scan indexed by one column per entry, regrouped into chunks of whole columns."""
     if header.chunk_columns != 1:
         raise ValueError("regroup needs a header indexed with one column per chunk")
-    per = max(1, min(header.columns, math.ceil(chunk_points / max(header.rows, 1))))
+    per = _chunk_columns(header, chunk_points)
     offsets = header.chunk_offsets
     grouped = tuple(offsets[i] for i in range(0, header.columns, per)) + (offsets[-1],)
     return dataclasses.replace(header, chunk_columns=per, chunk_offsets=grouped)
+
+
+def _chunk_columns(h: ScanHeader, chunk_points: int) -> int:
+    """Whole columns a chunk of about ``chunk_points`` points takes."""
+    return max(1, min(h.columns, math.ceil(chunk_points / max(h.rows, 1))))
 
 
 def chunk_jobs(plan: ScanPlan, columns_header: ScanHeader,
@@ -311,7 +316,7 @@ def _links(plans: list[ScanPlan], probes: list[FileProbe],
 
 def _unindexed(h: ScanHeader, chunk_points: int) -> ScanHeader:
     """The probe's header regrouped as :func:`regroup` would, its chunks' bytes not known."""
-    per = max(1, min(h.columns, math.ceil(chunk_points / max(h.rows, 1))))
+    per = _chunk_columns(h, chunk_points)
     n_chunks = -(-h.columns // per)
     return dataclasses.replace(h, chunk_columns=per,
                                chunk_offsets=(h.chunk_offsets[0],) + (-1,) * n_chunks)

@@ -571,6 +571,9 @@ def read_scan(header: ScanHeader) -> ScanChunk:
 
 #: bytes of whole chunks parsed at once while the bytes after them are read
 PARSE_PIECE_BYTES = 4 << 20
+#: a point line past the first longer than this is not PTX (:func:`read_columns_from`, which
+#: has no index to say where the line ends, reads on until it finds the LF)
+LONGEST_POINT_LINE = 64 << 20
 #: bytes of the first piece of a read on (:func:`read_columns_from`): the parse waits for
 #: them (``storage.localread.FIRST_BLOCK``)
 FIRST_PIECE_BYTES = 1 << 20
@@ -673,9 +676,10 @@ class FileProbe:
 PROBE_BYTES = 1 << 20
 
 
-def probe_ptx(path: str) -> FileProbe:
+def probe_ptx(path: str, block_bytes: int = PROBE_BYTES) -> FileProbe:
     """Parse the first scan's header and first point line, and measure the point lines that
-    follow them in the first :data:`PROBE_BYTES` of the file.
+    follow them in the first ``block_bytes`` of the file (the reader fetches the block after
+    it too, ahead of need: two blocks in all).
 
     Raises
     ------
@@ -686,7 +690,7 @@ def probe_ptx(path: str) -> FileProbe:
     fs, local_path = fsspec.core.url_to_fs(path)
     size = int(fs.size(local_path))
     with _ranges(path) as ranges:
-        cur = _Cursor(ranges, PROBE_BYTES)
+        cur = _Cursor(ranges, int(block_bytes))
         if not cur.skip_whitespace():
             what = "file is empty" if size == 0 else "file holds only whitespace, no scan"
             raise PTXFormatError(path, None, what)
@@ -774,6 +778,7 @@ def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
     size = int(size_hint) if size_hint else n_lines * 64
     with _ranges(header.path) as ranges:
         base, pos, done, t = int(start_byte), 0, 0, 0
+        counted = False  # the lines left at the end of the file
         buf = aligned_buffer(max(size, 1), base)
         pending = ranges.start(buf, base)
         try:
@@ -786,28 +791,40 @@ def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
                     break
                 got = pending.wait(want)
                 eof = got < want  # the read ended before the bytes asked for
+                if eof and not counted:
+                    # the lines left to the end of the file, counted as the index counts them
+                    # (a last line without LF too): too few is a truncated scan, reported as
+                    # the index reports it, whatever a cut last line would parse to
+                    counted = True
+                    left = done + int(np.count_nonzero(buf[pos:got] == 10))
+                    left += 1 if got > pos and buf[got - 1] != 10 else 0
+                    if c0 * rows + left < header.n_points:
+                        raise _truncated(header.path, f"scan {header.index + 1}",
+                                         header.data_line, header.n_points, c0 * rows + left)
                 last = rfind_byte(buf, pos, got, 10)
                 if last >= 0:
                     piece = buf[pos:last + 1]
                 elif eof and got > pos:
                     # the file's last line, without an LF: parsed as one that has it
                     piece = np.concatenate([buf[pos:got], np.array([10], np.uint8)])
-                elif eof:
+                elif eof:  # pragma: no cover - the count above saw it
                     raise _truncated(header.path, f"scan {header.index + 1}",
                                      header.data_line, header.n_points, c0 * rows + done)
-                elif got - pos > MAX_LINE_BYTES:
+                elif got - pos > LONGEST_POINT_LINE:
                     raise PTXFormatError(header.path, first_line + done,
-                                         f"point line is longer than {MAX_LINE_BYTES} bytes")
+                                         f"point line is longer than {LONGEST_POINT_LINE} bytes")
                 elif got < buf.size:
                     want = min(got + PARSE_PIECE_BYTES, buf.size)  # the line's end is coming
                     continue
                 else:
-                    # the guess was short: read on from the line the buffer cuts
+                    # the guess was short, or the buffer ends inside a long line: read on from
+                    # the line's start into a larger buffer
                     pending.stop()
                     per = (base + pos - start_byte) / done if done else 64.0
+                    size = max(int((n_lines - done) * per * 1.05), 2 * (got - pos)) + (64 << 10)
                     base += pos
                     pos = 0
-                    buf = aligned_buffer(int((n_lines - done) * per * 1.05) + (64 << 10), base)
+                    buf = aligned_buffer(size, base)
                     pending = ranges.start(buf, base)
                     want = min(PARSE_PIECE_BYTES, buf.size)
                     continue

@@ -139,7 +139,7 @@ def test_files_that_look_like_several_scans_are_indexed_first(furnace, cluster, 
     assert summary.stats["scans"] == 13
 
 
-@pytest.mark.parametrize("damage", ["truncated", "bad token", "text after"])
+@pytest.mark.parametrize("damage", ["truncated", "cut in a line", "bad token", "text after"])
 def test_bad_input_fails_as_the_indexed_read_does(furnace, cluster, paths, tmp_path, damage,
                                                   monkeypatch):
     monkeypatch.setattr(ptx, "PROBE_BYTES", 16 << 10)  # it does not see the file's end
@@ -148,6 +148,9 @@ def test_bad_input_fails_as_the_indexed_read_does(furnace, cluster, paths, tmp_p
     lines = text.split(b"\n")
     if damage == "truncated":
         text = b"\n".join(lines[: len(lines) // 2]) + b"\n"
+    elif damage == "cut in a line":  # an interrupted copy
+        cut = len(b"\n".join(lines[: len(lines) // 2])) + 9
+        text = text[:cut]
     elif damage == "bad token":
         i = len(lines) // 3
         lines[i] = b"1.5 x2 " + b" ".join(lines[i].split()[2:])
@@ -168,6 +171,6 @@ def test_bad_input_fails_as_the_indexed_read_does(furnace, cluster, paths, tmp_p
             assert not Path(cfg.store).exists()
     assert errors[0] == errors[1]
     assert errors[0][0] == str(bad)
-    want = {"truncated": ["linked"], "bad token": ["linked"],
+    want = {"truncated": ["linked"], "cut in a line": ["linked"], "bad token": ["linked"],
             "text after": ["linked, then indexed"]}[damage]
     assert paths == [*want, "indexed"]

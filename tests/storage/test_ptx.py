@@ -604,10 +604,19 @@ def test_the_last_run_finds_text_after_the_scan(tmp_path: Path, after: str) -> N
     assert data[len(GOOD):e.value.offset].strip() == b""
 
 
-@pytest.mark.parametrize("keep", [len(HEADER) + 17 * k - cut for k, cut in
-                                  [(5, 0), (5, 3), (3, 1), (1, 0), (0, 0)]])
-def test_a_truncated_scan_is_reported_as_the_index_does(tmp_path: Path, keep: int) -> None:
-    path = _write(tmp_path, GOOD[:keep])
+@pytest.mark.parametrize(("keep", "tail"), [
+    (len(HEADER) + 17 * k - cut, tail) for k, cut, tail in [
+        (5, 0, ""), (5, 3, ""), (3, 1, ""), (1, 0, ""), (0, 0, ""),
+        (5, 10, ""),      # cut inside a value: the last line has 2 values
+        (5, 10, "\n"),    # ... and ends with an LF
+        (3, 0, "   "),    # blanks after the last whole line, no LF
+        (2, 0, "\n\n"),   # blank lines after the last whole line
+    ]])
+def test_a_truncated_scan_is_reported_as_the_index_does(tmp_path: Path, keep: int,
+                                                        tail: str) -> None:
+    """However the file was cut (an interrupted copy), the read without an index says what the
+    index says: the scan is truncated, after the lines the index counts."""
+    path = _write(tmp_path, GOOD[:keep] + tail)
     want = _index_error(path)
     for per, hint in [(1, 8), (3, None), (2, 1)]:
         with pytest.raises(PTXFormatError) as e:
@@ -652,3 +661,21 @@ def test_offsets_alone_are_the_offsets_of_a_world_read(tmp_path: Path) -> None:
     np.testing.assert_array_equal(np.array(origin) + both.offsets.astype(np.float64), both.xyz)
     with pytest.raises(ValueError, match="need offsets"):
         read_columns(h, 2, 20, off[2], off[20], world=False)
+
+
+def test_a_long_point_line_is_read_as_the_index_reads_it(tmp_path: Path) -> None:
+    """A point line far longer than a header line (here padded with 70 000 blanks) is read
+    without an index as with one, in buffers that grow past it."""
+    rng = np.random.default_rng(14)
+    path = str(tmp_path / "long.ptx")
+    write_ptx(path, [_random_scan(rng, 12, 5, False)])
+    lines = Path(path).read_text().split("\n")
+    lines[11 + 23] = lines[11 + 23] + " " * 70_000
+    Path(path).write_text("\n".join(lines))
+    (h,) = index_ptx(path, 1)
+    want = read_scan(h)
+    for hint in (None, 1000):
+        got, _ = read_columns_from(probe_ptx(path).header, 0, 12, h.chunk_offsets[0],
+                                   size_hint=hint, to_end=True)
+        np.testing.assert_array_equal(got.xyz, want.xyz)
+        np.testing.assert_array_equal(got.intensity, want.intensity)

@@ -258,6 +258,8 @@ class Runner:
             if not any(k in keys for ks in running.values() for k in ks):
                 return
             time.sleep(0.02)
+        logging.getLogger(__name__).warning(
+            "cancelled tasks still run after %.0f s; going on without them", timeout_s)
 
     @contextlib.contextmanager
     def _stage(self, label: str, total: int) -> Iterator[Callable[[], None]]:

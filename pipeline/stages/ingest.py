@@ -28,10 +28,8 @@ sections stage (``pipeline.stages.sections.stage_tile``), which then never reads
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +39,7 @@ from pipeline.config import JobConfig
 from pipeline.plancheck import check_disjoint
 from pipeline.runner import Runner
 from pipeline.stages.sections import TileJob, sections_origin, stage_tile
+from storage import ptx
 from storage.errors import PTXFormatError
 from storage.ptx import (
     FileProbe,
@@ -388,7 +387,8 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
     done = store.done_tasks(STAGE)
     if runner.distributed and not done and \
             len(cfg.scans) >= LINKED_FILES_PER_WORKER * runner.n_workers:
-        probes = _probe(cfg.scans)
+        # read by the workers, as the index pass is: the driver may not see the scans' paths
+        probes = runner.map("probe", probe_ptx, list(cfg.scans), ptx.PROBE_BYTES)
         if all(p.one_scan_likely() for p in probes):
             linked = _run_linked(cfg, store, runner, probes, slicing)
             if linked is not None:
@@ -399,12 +399,6 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
             store.remove_staging("sections")
             done = {}
     return _run_indexed(cfg, store, runner, done, slicing)
-
-
-def _probe(paths: Sequence[str]) -> list[FileProbe]:
-    """The start of every file, read side by side (a few small reads of each)."""
-    with concurrent.futures.ThreadPoolExecutor(min(8, len(paths))) as pool:
-        return list(pool.map(probe_ptx, paths))
 
 
 def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict[str, Any],

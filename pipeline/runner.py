@@ -351,15 +351,11 @@ class Pending:
                                        or after[hi] < first + lo):
                 hi += 1
             keys = [f"{self.label}-{self._token}-{first + i}" for i in range(lo, hi)]
-            if after is None:
-                self._futures += r.client.map(
-                    self._bound, items[lo:hi], pure=False, retries=0, priority=self.priority,
-                    key=keys)
-            else:
-                before = [None if a is None else self._futures[a] for a in after[lo:hi]]
-                self._futures += r.client.map(
-                    self._bound, items[lo:hi], before, pure=False, retries=0,
-                    priority=self.priority, key=keys)
+            args = [items[lo:hi]]
+            if after is not None:
+                args.append([None if a is None else self._futures[a] for a in after[lo:hi]])
+            self._futures += r.client.map(self._bound, *args, pure=False, retries=0,
+                                          priority=self.priority, key=keys)
             lo = hi
 
     def completed(self) -> Iterator[tuple[int, Any]]:

@@ -714,11 +714,14 @@ def probe_ptx(path: str, block_bytes: int = PROBE_BYTES) -> FileProbe:
 
 class TextAfterScan(Exception):
     """More than whitespace follows a scan read to its end with :func:`read_columns_from`:
-    another scan, or text that is not one (which :func:`index_ptx` reports)."""
+    another scan, or text that is not one (which :func:`index_ptx` reports). ``read`` is what
+    the read gave all the same (its columns are whole), in the process that raised it."""
 
-    def __init__(self, path: str, offset: int) -> None:
+    def __init__(self, path: str, offset: int,
+                 read: tuple[ScanChunk, dict[int, int]] | None = None) -> None:
         self.path = path
         self.offset = int(offset)
+        self.read = read
         super().__init__(f"{path}: text after the first scan at byte {offset}")
 
     def __reduce__(self) -> tuple[Any, ...]:
@@ -838,24 +841,28 @@ def read_columns_from(header: ScanHeader, c0: int, c1: int, start_byte: int,
                 done += k
                 pos += min(nbytes, got - pos)
                 want = min(pos + PARSE_PIECE_BYTES, buf.size)
+            after = None
             if to_end:
-                pending = _check_rest(ranges, header.path, buf, base, pos, pending)
+                after, pending = _text_after(ranges, buf, base, pos, pending)
         finally:
             pending.stop()
-    return _as_columns(parsed, c0, c1, rows), found
+    read = (_as_columns(parsed, c0, c1, rows), found)
+    if after is not None:
+        raise TextAfterScan(header.path, after, read)
+    return read
 
 
-def _check_rest(ranges: Any, path: str, buf: np.ndarray, base: int, pos: int,
-                pending: Any) -> Any:
-    """Raise :class:`TextAfterScan` unless only whitespace follows ``base + pos`` to the end of
-    the file; returns the read in progress (for the caller to stop)."""
+def _text_after(ranges: Any, buf: np.ndarray, base: int, pos: int,
+                pending: Any) -> tuple[int | None, Any]:
+    """The byte of the first text other than whitespace from ``base + pos`` to the end of the
+    file (None: none), and the read in progress (for the caller to stop)."""
     while True:
         got = pending.wait(buf.size)
         p, _ = skip_whitespace(buf, pos, got)
         if p < got:
-            raise TextAfterScan(path, base + p)
+            return base + p, pending
         if got < buf.size:
-            return pending
+            return None, pending
         pending.stop()
         base += got
         pos = 0

@@ -236,10 +236,6 @@ class ChunkLink:
     line_bytes: float  # the probe's guess of a point line's bytes
     sections_origin: tuple[float, float, float] | None = None
 
-    @property
-    def key(self) -> str:
-        return task_key(self.plan.k, self.chunk)
-
 
 @dataclass(frozen=True, slots=True)
 class LinkResult:
@@ -278,8 +274,9 @@ def ingest_link(link: ChunkLink, before: LinkResult | None, store_url: str,
         except TextAfterScan as exc:
             # the columns are whole: the driver numbers the scans again once every task is
             # done (none is stopped half way)
-            data, found = read_columns_from(h, link.lo, link.hi, start, origin, marks=marks,
-                                            size_hint=hint, world=False)
+            if exc.read is None:  # pragma: no cover - raised in this process, with its read
+                raise
+            data, found = exc.read
             after = exc.offset
     except TruncatedScan:
         raise  # as the index reports it: the file's scan, not this chunk

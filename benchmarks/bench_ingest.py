@@ -30,7 +30,7 @@ from common import WORK, clear_store, median, simulated, worker_peak_rss_mb, wri
 
 def pandas_parse(files: list[Path]) -> tuple[float, int]:
     """pandas' C parser on the files, in a fresh process: a Runner gives its own process the
-    workers' malloc settings (``pipeline.runner.keep_freed_memory``), which are not pandas'."""
+    workers' malloc settings (``furnace_wall.pipeline.runner.keep_freed_memory``), which are not pandas'."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -60,8 +60,8 @@ def slicing_kernel(store_url: str) -> float:
     """The slicing kernel alone on one thread: grid points per second."""
     import numba
 
-    from storage.store import FurnaceStore
-    from tasks.slicing import slice_grid
+    from furnace_wall.storage.store import FurnaceStore
+    from furnace_wall.tasks.slicing import slice_grid
 
     numba.set_num_threads(1)
     store = FurnaceStore.open(store_url)
@@ -78,9 +78,9 @@ def slicing_kernel(store_url: str) -> float:
 
 
 def run_size(points: int, repeats: int, workers: int) -> dict:
-    from pipeline.config import load_job
-    from pipeline.job import run_job
-    from pipeline.runner import Runner
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.job import run_job
+    from furnace_wall.pipeline.runner import Runner
 
     out = simulated(points)
     cfg = load_job(str(out / "job.toml"), env={})

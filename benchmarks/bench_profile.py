@@ -58,9 +58,9 @@ def task_times(stream: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 def main() -> None:
     from distributed import get_task_stream
 
-    from pipeline.config import load_job
-    from pipeline.job import run_job
-    from pipeline.runner import Runner
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.job import run_job
+    from furnace_wall.pipeline.runner import Runner
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=float, default=60, help="millions of simulated points")

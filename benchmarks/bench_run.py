@@ -69,9 +69,9 @@ def cloudcompare_load(files: list[Path]) -> float | None:
 
 
 def main() -> None:
-    from pipeline.config import load_job
-    from pipeline.job import run_job
-    from pipeline.runner import Runner
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.job import run_job
+    from furnace_wall.pipeline.runner import Runner
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=float, default=20, help="millions of simulated points")
@@ -154,9 +154,9 @@ def main() -> None:
 
 def each_method(args: argparse.Namespace) -> None:
     """Every method of ``--each`` alone, interleaved, with its ratio to nominal's run."""
-    from pipeline.config import load_job
-    from pipeline.job import run_job
-    from pipeline.runner import Runner
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.job import run_job
+    from furnace_wall.pipeline.runner import Runner
 
     methods = list(dict.fromkeys(["nominal", *args.each.split(",")]))
     points = int(args.points * 1_000_000)

@@ -7,7 +7,7 @@ and a bounded load test on loopback. Results go to ``benchmarks/results/tiles.js
 - *direct*: ``render_tile`` + ``encode_png`` on one thread over every full-resolution tile;
   *warm* = every chunk already decoded in the ``ChunkCache``, *cold* = the cache emptied before
   each tile (each tile decodes the up to 2 x 2 chunks it touches; the files are in the OS cache).
-- *http*: the server in a child process (``pipeline.server.serve``), every full-resolution tile
+- *http*: the server in a child process (``furnace_wall.pipeline.server.serve``), every full-resolution tile
   fetched by an httpx client at concurrency 8; per core = requests / the server's CPU seconds
   (user + system), so the client's own CPU use on the same 2 cores does not count.
 - *load*: ``--requests`` random tiles of every zoom (the viewer's mix) at ``--concurrency``,
@@ -36,11 +36,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.server.registry import FurnaceRegistry  # noqa: E402
-from pipeline.server.tiles import ChunkCache, encode_png, render_tile  # noqa: E402
-from storage.maps import MAP_CHUNK, create_map, level_geometry, write_block  # noqa: E402
-from storage.store import FurnaceStore  # noqa: E402
-from tasks.pyramid import downsample2, pyramid_shapes  # noqa: E402
+from furnace_wall.pipeline.server.registry import FurnaceRegistry  # noqa: E402
+from furnace_wall.pipeline.server.tiles import ChunkCache, encode_png, render_tile  # noqa: E402
+from furnace_wall.storage.maps import MAP_CHUNK, create_map, level_geometry, write_block  # noqa: E402
+from furnace_wall.storage.store import FurnaceStore  # noqa: E402
+from furnace_wall.tasks.pyramid import downsample2, pyramid_shapes  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results" / "tiles.json"
 
@@ -142,14 +142,14 @@ def bench_direct(store_path: Path) -> dict:
 
 
 class Server:
-    """``pipeline.server.serve`` in a child process on a free loopback port."""
+    """``furnace_wall.pipeline.server.serve`` in a child process on a free loopback port."""
 
     def __init__(self, store_path: Path, cache_bytes: int) -> None:
         s = socket.socket()
         s.bind(("127.0.0.1", 0))
         self.port = s.getsockname()[1]
         s.close()
-        code = ("from pipeline.server import serve, ServerConfig; "
+        code = ("from furnace_wall.pipeline.server import serve, ServerConfig; "
                 f"serve([{str(store_path)!r}], port={self.port}, log_level='warning', "
                 f"config=ServerConfig(cache_bytes={cache_bytes}))")
         self.proc = subprocess.Popen([sys.executable, "-c", code], cwd=str(REPO),

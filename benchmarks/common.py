@@ -20,7 +20,7 @@ RESULTS = HERE / "results"
 
 def simulated(points: int, *, seed: int = 11, scale: float = 1.0) -> Path:
     """A simulated furnace of about ``points`` points (made once, kept under benchmarks/work)."""
-    from pipeline.simulate import write_simulation
+    from furnace_wall.pipeline.simulate import write_simulation
 
     out = WORK / f"furnace-{points // 1_000_000}M-s{seed}"
     if not (out / "job.toml").exists():
@@ -48,7 +48,7 @@ def worker_peak_rss_mb(client: Any) -> dict[str, float]:
 def clear_store(url: str) -> None:
     """Delete a store a previous run left, before the clock starts: a timed ``run_job(...,
     force=True)`` then measures the job, not the deletion (0.1-0.5 s at 60 M points here)."""
-    from storage.store import remove_store, store_exists
+    from furnace_wall.storage.store import remove_store, store_exists
 
     if store_exists(url):
         remove_store(url)
@@ -84,7 +84,7 @@ def machine_gauge(repeats: int = 5) -> dict[str, float]:
 
     import numpy as np
 
-    from tasks.textparse import format_line_bytes, format_point_lines, parse_point_lines
+    from furnace_wall.tasks.textparse import format_line_bytes, format_point_lines, parse_point_lines
 
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-12.0, 12.0, size=(GAUGE_LINES, 3))

@@ -24,11 +24,11 @@ METHODS = ("nominal", "strips", "bspline", "robust")
 
 
 def run_preset(preset: str, seed: int, points: int | None, scale: float) -> dict:
-    from pipeline.config import load_job
-    from pipeline.evaluate import evaluate_store
-    from pipeline.job import run_job
-    from pipeline.runner import Runner
-    from pipeline.simulate import write_simulation
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.evaluate import evaluate_store
+    from furnace_wall.pipeline.job import run_job
+    from furnace_wall.pipeline.runner import Runner
+    from furnace_wall.pipeline.simulate import write_simulation
 
     out = WORK / f"table3-{preset}-s{seed}"
     files = write_simulation(out, preset=preset, seed=seed, points=points, scale=scale)

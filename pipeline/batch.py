@@ -26,10 +26,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from pipeline.config import JobConfig, load_job, read_toml
-from pipeline.job import run_job
-from pipeline.runner import Runner
-from storage.errors import FurnaceError, JobError
+from furnace_wall.pipeline.config import JobConfig, load_job, read_toml
+from furnace_wall.pipeline.job import run_job
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.storage.errors import FurnaceError, JobError
 
 
 @dataclass(frozen=True, slots=True)

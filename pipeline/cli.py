@@ -19,7 +19,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from storage.errors import FurnaceError
+from furnace_wall.storage.errors import FurnaceError
 
 app = typer.Typer(
     name="furnace",
@@ -65,13 +65,13 @@ def _main(
 
 
 def _progress(enabled: bool = True):  # noqa: ANN202
-    from pipeline.progress import StageProgress
+    from furnace_wall.pipeline.progress import StageProgress
 
     return StageProgress(err_console, enabled=enabled and not os.environ.get("FURNACE_NO_PROGRESS"))
 
 
 def _runner(scheduler, scheduler_file, workers, progress, report=None):  # noqa: ANN001, ANN202
-    from pipeline.runner import Runner
+    from furnace_wall.pipeline.runner import Runner
 
     return Runner(scheduler, workers=workers, scheduler_file=scheduler_file, progress=progress,
                   performance_report=report)
@@ -86,7 +86,7 @@ def simulate(
     points: Annotated[int | None, typer.Option("--points", help="Total points over all scans.")] = None,
 ) -> None:
     """Simulate a scanned furnace: PTX files, the truth (truth.json) and a job file."""
-    from pipeline.simulate import write_simulation
+    from furnace_wall.pipeline.simulate import write_simulation
 
     t0 = time.perf_counter()
     with _progress() as progress:
@@ -98,7 +98,7 @@ def simulate(
 
 
 def _config(inputs: list[str], out: str | None, methods: str | None):  # noqa: ANN202
-    from pipeline.config import config_from_scans, load_job
+    from furnace_wall.pipeline.config import config_from_scans, load_job
 
     if len(inputs) == 1 and inputs[0].endswith(".toml"):
         cfg = load_job(inputs[0])
@@ -106,7 +106,7 @@ def _config(inputs: list[str], out: str | None, methods: str | None):  # noqa: A
         if out:
             changes["store"] = out
         if methods:
-            from pipeline.config import build_config
+            from furnace_wall.pipeline.config import build_config
 
             data = {"job": {"scans": list(cfg.scans), "store": changes.get("store", cfg.store),
                             "methods": methods}}
@@ -142,7 +142,7 @@ def ingest(
     workers: WorkersOpt = None,
 ) -> None:
     """Index and ingest PTX files and slice them into sections (no maps)."""
-    from pipeline.job import run_job
+    from furnace_wall.pipeline.job import run_job
 
     cfg = _config(scans, out, None)
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress) as runner:
@@ -161,7 +161,7 @@ def run(
     workers: WorkersOpt = None, performance_report: ReportOpt = None,
 ) -> None:
     """Run every stage: ingest, sections, fit, difference maps, regions."""
-    from pipeline.job import run_job
+    from furnace_wall.pipeline.job import run_job
 
     cfg = _config(inputs, out, methods)
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress,
@@ -181,9 +181,9 @@ def demo(
     scheduler: SchedulerOpt = None, workers: WorkersOpt = None,
 ) -> None:
     """The embedded default: simulate a furnace, process it end to end, say what was found."""
-    from pipeline.config import load_job
-    from pipeline.job import run_job
-    from pipeline.simulate import write_simulation
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.job import run_job
+    from furnace_wall.pipeline.simulate import write_simulation
 
     with _progress() as progress:
         files = write_simulation(out, preset="furnace", seed=seed, scale=scale, points=points,
@@ -198,7 +198,7 @@ def demo(
 
 
 def _demo_report(cfg, files) -> None:  # noqa: ANN001
-    from pipeline.report import describe_results
+    from furnace_wall.pipeline.report import describe_results
 
     for line in describe_results(cfg.store, str(files.truth)):
         console.print(line)
@@ -218,7 +218,7 @@ def batch(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from pipeline.batch import load_manifest, run_batch
+    from furnace_wall.pipeline.batch import load_manifest, run_batch
 
     m = load_manifest(manifest)
     if summary:
@@ -259,7 +259,7 @@ def evaluate(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Score the maps against the simulator's truth: recall, false alarms, depth error, verdict."""
-    from pipeline.evaluate import evaluate_store
+    from furnace_wall.pipeline.evaluate import evaluate_store
 
     chosen = [m.strip() for m in methods.split(",")] if methods else None
     scores = evaluate_store(store, truth, chosen)
@@ -305,17 +305,17 @@ def regions(
     scheduler: SchedulerOpt = None, workers: WorkersOpt = None,
 ) -> None:
     """Deterioration regions: area, depths, volume, centroid and box of each, as CSV or JSON."""
-    from pipeline.stages.regions import (
+    from furnace_wall.pipeline.stages.regions import (
         compute_regions,
         format_regions,
         regions_settings,
         regions_table,
     )
-    from storage.store import FurnaceStore
+    from furnace_wall.storage.store import FurnaceStore
 
     st = FurnaceStore.open(store)
     if method not in st.methods():
-        from storage.errors import StoreError
+        from furnace_wall.storage.errors import StoreError
 
         raise StoreError(f"{store}: no map for method {method!r} (maps: {st.methods()})")
     stored = "regions" in st.root and method in st.root["regions"]
@@ -339,7 +339,7 @@ def serve(
     tokens: Annotated[str | None, typer.Option("--tokens", help="TOML file: [tokens] token = [furnace ids].")] = None,
 ) -> None:
     """Stream the maps: tile server and browser viewer (http://HOST:PORT/)."""
-    from pipeline.server.app import serve as run_server
+    from furnace_wall.pipeline.server.app import serve as run_server
 
     err_console.print(f"serving {len(stores)} store(s) on http://{host}:{port}/")
     run_server(stores, host, port, tokens)
@@ -348,7 +348,7 @@ def serve(
 @app.command()
 def info(store: Annotated[str, typer.Argument(help="A furnace store.")]) -> None:
     """What a store holds."""
-    from pipeline.report import store_info
+    from furnace_wall.pipeline.report import store_info
 
     for line in store_info(store):
         console.print(line)

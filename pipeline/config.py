@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from storage.errors import JobError
+from furnace_wall.storage.errors import JobError
 
 KNOWN_METHODS = ("nominal", "strips", "bspline", "robust")
 

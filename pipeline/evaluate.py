@@ -21,7 +21,7 @@ and how deep. Per method:
   repair depth is matched to the region of its kind that holds its centre (the centre put on
   the true wall and taken to the fitted frame), and the region's area and volume are compared
   with the truth's part of the patch past that depth along the normal of the distorted wall
-  (``tasks.simulate.wall.patch_area_volume``):
+  (``furnace_wall.tasks.simulate.wall.patch_area_volume``):
   relative errors per patch and their medians, patches without a region and regions over no
   patch.
 
@@ -36,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from storage import maps
-from storage.errors import FurnaceError, JobError
-from storage.store import FurnaceStore
-from tasks.frame import AxisFrame
-from tasks.profile import profile_radius, segments_from_dicts
-from tasks.simulate.wall import (
+from furnace_wall.storage import maps
+from furnace_wall.storage.errors import FurnaceError, JobError
+from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.frame import AxisFrame
+from furnace_wall.tasks.profile import profile_radius, segments_from_dicts
+from furnace_wall.tasks.simulate.wall import (
     as_model,
     distortion_radius,
     patch_area_volume,
@@ -49,7 +49,7 @@ from tasks.simulate.wall import (
     true_deterioration,
     wall_radius,
 )
-from tasks.surfaces import surface_class
+from furnace_wall.tasks.surfaces import surface_class
 
 HEALTHY_LIMIT_M = 0.01
 FALSE_ALARM_LIMIT = 0.01

@@ -21,10 +21,10 @@ from typing import Any
 
 import fsspec
 
-from pipeline.config import JobConfig
-from pipeline.runner import Finishing, Runner
-from storage.errors import FurnaceError, StoreError
-from storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exists
+from furnace_wall.pipeline.config import JobConfig
+from furnace_wall.pipeline.runner import Finishing, Runner
+from furnace_wall.storage.errors import FurnaceError, StoreError
+from furnace_wall.storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exists
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +40,7 @@ def software_versions() -> dict[str, str]:
     import scipy
     import zarr
 
-    from pipeline import __name__ as _pkg  # noqa: F401
+    from furnace_wall.pipeline import __name__ as _pkg  # noqa: F401
 
     return {"furnace-wall": _package_version(), "python": platform.python_version(),
             "numpy": numpy.__version__, "scipy": scipy.__version__, "numba": numba.__version__,
@@ -110,8 +110,8 @@ def run_job(
     on_stage: Callable[[str], None] | None = None,
 ) -> JobSummary:
     """Run (or resume) every stage of ``cfg`` up to ``until`` (inclusive)."""
-    from pipeline.stages import ingest as ingest_stage
-    from pipeline.stages import sections as sections_stage
+    from furnace_wall.pipeline.stages import ingest as ingest_stage
+    from furnace_wall.pipeline.stages import sections as sections_stage
 
     store, fresh = open_or_create(cfg, force=force)
     runner.tasks = 0
@@ -153,17 +153,17 @@ def run_job(
                 tail = writes
                 info = {"section_points": s.n_points, "planes": s.n_planes}
             elif stage == "fit":
-                from pipeline.stages import fit as fit_stage
+                from furnace_wall.pipeline.stages import fit as fit_stage
 
                 if warm is not None:
                     warm.join()  # long done, unless the job is tiny
                 info = fit_stage.run_fit(cfg, store, runner, staged=writes)
             elif stage == "raster":
-                from pipeline.stages import raster as raster_stage
+                from furnace_wall.pipeline.stages import raster as raster_stage
 
                 info, tail = raster_stage.start_raster(cfg, store, runner)
             elif stage == "regions":
-                from pipeline.stages import regions as regions_stage
+                from furnace_wall.pipeline.stages import regions as regions_stage
 
                 info = regions_stage.run_regions(cfg, store, runner)
             else:  # pragma: no cover - STAGES is closed
@@ -207,13 +207,13 @@ def _stop_warm_up(warm: threading.Thread | None) -> None:
 
 def _warm_up_fit(cfg: JobConfig) -> None:
     # the stage's module is imported here too, off the thread that starts the ingest
-    from pipeline.stages import fit as fit_stage
+    from furnace_wall.pipeline.stages import fit as fit_stage
 
     fit_stage.warm_up(cfg)
 
 
 class _Done:
-    """The tail of a stage with nothing left running (:class:`pipeline.runner.Finishing`)."""
+    """The tail of a stage with nothing left running (:class:`furnace_wall.pipeline.runner.Finishing`)."""
 
     def wait(self) -> None:
         pass

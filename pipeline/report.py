@@ -9,8 +9,8 @@ from collections.abc import Iterator
 
 from rich.table import Table
 
-from storage import maps
-from storage.store import FurnaceStore
+from furnace_wall.storage import maps
+from furnace_wall.storage.store import FurnaceStore
 
 
 def _segments_table(segments: list[dict]) -> Table:
@@ -71,7 +71,7 @@ def describe_results(url: str, truth_path: str | None = None) -> Iterator[object
     """The demo's closing account: what was found, how well, and where to look."""
     yield from store_info(url)
     if truth_path:
-        from pipeline.evaluate import evaluate_store
+        from furnace_wall.pipeline.evaluate import evaluate_store
 
         scores = evaluate_store(url, truth_path)
         t = Table(title="against the simulator's truth", header_style="bold")

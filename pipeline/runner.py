@@ -2,7 +2,7 @@
 
 A :class:`Runner` owns the connection for one command. ``Runner.map`` submits one Dask task per
 item, shows a progress bar that follows the tasks as they finish, and returns the results in
-item order. A task that raises a :class:`~storage.errors.FurnaceError` (bad input) stops the
+item order. A task that raises a :class:`~furnace_wall.storage.errors.FurnaceError` (bad input) stops the
 stage: the remaining tasks are cancelled and the error is raised in the caller as it was raised
 in the task, with no retries (Dask retries only lost workers, never data errors).
 """
@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import dask
 
-from storage.errors import FurnaceError
+from furnace_wall.storage.errors import FurnaceError
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ class Runner:
     scheduler_file
         A scheduler file written by ``dask scheduler --scheduler-file``.
     progress
-        A :class:`pipeline.progress.Progress`-like object (``stage(label, total)`` context
+        A :class:`furnace_wall.pipeline.progress.Progress`-like object (``stage(label, total)`` context
         manager returning an ``advance()`` callable), or None for no display.
     """
 

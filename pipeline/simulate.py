@@ -8,10 +8,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import job_toml
-from storage.errors import JobError
-from storage.ptx import PTXScan, write_ptx
-from tasks.simulate import PRESETS, simulate
+from furnace_wall.pipeline.config import job_toml
+from furnace_wall.storage.errors import JobError
+from furnace_wall.storage.ptx import PTXScan, write_ptx
+from furnace_wall.tasks.simulate import PRESETS, simulate
 
 
 @dataclass(frozen=True, slots=True)

@@ -13,7 +13,7 @@ does not grow with the file), parses and checks every header and records where e
 chunk (memory proportional to the chunk). :func:`write_ptx` formats with a numba kernel into a
 reused buffer and renames a temporary file into place.
 
-Bad input raises :class:`~storage.errors.PTXFormatError` with the file, the 1-based line and what
+Bad input raises :class:`~furnace_wall.storage.errors.PTXFormatError` with the file, the 1-based line and what
 is wrong: header and truncation problems from :func:`index_ptx`, bad tokens from
 :func:`read_chunk`. Scans are counted from 1 in messages ("scan 1 is truncated"), from 0 in
 :attr:`ScanHeader.index`. Leniencies, on purpose: blank lines before a header and whitespace at
@@ -37,9 +37,9 @@ import fsspec
 import numpy as np
 from fsspec.implementations.local import LocalFileSystem
 
-from storage.errors import PTXFormatError
-from storage.localread import RangeReader, aligned_buffer, readinto_at
-from tasks.textparse import (
+from furnace_wall.storage.errors import PTXFormatError
+from furnace_wall.storage.localread import RangeReader, aligned_buffer, readinto_at
+from furnace_wall.tasks.textparse import (
     ERR_LINE_COUNT,
     ParsedPoints,
     PointFormatError,
@@ -184,7 +184,7 @@ class _FsspecRanges:
 @contextlib.contextmanager
 def _ranges(path: str) -> Iterator[Any]:
     """Range reads of ``path``, ``start(out, offset)`` -> a read to ``wait(n)`` for: a
-    :class:`~storage.localread.RangeReader` for a local file (the page cache where it holds the
+    :class:`~furnace_wall.storage.localread.RangeReader` for a local file (the page cache where it holds the
     bytes, the disk directly past it, in a thread beside the parse), else the fsspec file."""
     fs, local_path = fsspec.core.url_to_fs(path)
     if isinstance(fs, LocalFileSystem):
@@ -575,7 +575,7 @@ PARSE_PIECE_BYTES = 4 << 20
 #: has no index to say where the line ends, reads on until it finds the LF)
 LONGEST_POINT_LINE = 64 << 20
 #: bytes of the first piece of a read on (:func:`read_columns_from`): the parse waits for
-#: them (``storage.localread.FIRST_BLOCK``)
+#: them (``furnace_wall.storage.localread.FIRST_BLOCK``)
 FIRST_PIECE_BYTES = 1 << 20
 
 

@@ -6,7 +6,7 @@ picture. Paths with a protocol (``s3://...``, ``memory://...``) go through fsspe
 stores publish a file whole on close.
 
 The map is drawn with high z at the top (row 0 of the array is the lowest z), theta from 0 to 360
-degrees left to right, NaN (not observed) left white. Colours are ``tasks.colormap.colorize``'s,
+degrees left to right, NaN (not observed) left white. Colours are ``furnace_wall.tasks.colormap.colorize``'s,
 shared with the tile server.
 """
 
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from tasks.colormap import colorize
+from furnace_wall.tasks.colormap import colorize
 
 __all__ = ["Quicklook", "quicklook_png", "render_quicklook", "write_quicklook"]
 

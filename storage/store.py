@@ -13,7 +13,7 @@ Layout::
     sections/scan          (n,) int16 scan index k
     sections/offsets       (planes + 1,) int64
     references/<method>    attrs: the fitted parameters
-    maps/<method>/<level>  OME-Zarr 0.5 multiscales (``storage.maps``)
+    maps/<method>/<level>  OME-Zarr 0.5 multiscales (``furnace_wall.storage.maps``)
     _staging/<key>/        scratch of the shuffles between stages (raw arrays + meta.json, not
                            Zarr), removed when the stage that reads them ends
 
@@ -40,7 +40,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
-from storage.errors import StoreError
+from furnace_wall.storage.errors import StoreError
 
 log = logging.getLogger(__name__)
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_ieee
+from furnace_wall.tasks._jit import ngjit, ngjit_ieee
 
 __all__ = ["CircleFits", "fit_circles"]
 

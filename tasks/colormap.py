@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks._jit import ngjit
+from furnace_wall.tasks._jit import ngjit
 
 __all__ = ["COLOR_STOPS", "N_LEVELS", "colorize", "lookup_table"]
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_ieee, ngjit_inline
+from furnace_wall.tasks._jit import ngjit, ngjit_ieee, ngjit_inline
 
 TWO_PI = 2.0 * np.pi
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks._jit import ngjit
+from furnace_wall.tasks._jit import ngjit
 
 __all__ = ["downsample2", "pyramid_shapes", "source_slices"]
 

@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit
-from tasks.frame import AxisFrame
+from furnace_wall.tasks._jit import ngjit
+from furnace_wall.tasks.frame import AxisFrame
 
 __all__ = [
     "STRIP",

@@ -76,7 +76,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy import ndimage
 
-from tasks._jit import ngjit
+from furnace_wall.tasks._jit import ngjit
 
 __all__ = [
     "DEFAULT_GAP_M",

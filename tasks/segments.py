@@ -1,7 +1,7 @@
 """Segmentation of the radius profile R(z) into cylinders, cones and tori (paper section 2.2).
 
 The input is one robust radius per plane about the fitted axis (metres) at the plane heights
-``z_m``; the output is a contiguous list of :class:`tasks.profile.Segment` from the lowest to the
+``z_m``; the output is a contiguous list of :class:`furnace_wall.tasks.profile.Segment` from the lowest to the
 highest plane, each with its initial parameters (paper Table 1: S1 cylinder, S2 cone, ...).
 
 Why not a plain dynamic programme with a penalty per segment: the penalty that keeps a smooth
@@ -75,8 +75,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from tasks._jit import ngjit
-from tasks.profile import Segment
+from furnace_wall.tasks._jit import ngjit
+from furnace_wall.tasks.profile import Segment
 
 __all__ = ["segment_profile"]
 

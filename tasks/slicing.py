@@ -59,7 +59,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_parallel
+from furnace_wall.tasks._jit import ngjit, ngjit_parallel
 
 __all__ = ["Sections", "slice_grid", "sort_by_plane", "sort_offsets_by_plane", "tile_block_range"]
 

@@ -32,7 +32,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks._jit import ngjit, ngjit_inline
 
 __all__ = [
     "TextParseError",

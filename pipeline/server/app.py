@@ -7,7 +7,7 @@ Endpoints (GET only; anything else is 405):
 - ``/furnaces``: the furnaces this client may see: id, methods, levels, map size, frame.
 - ``/furnaces/{id}``: one furnace's metadata (the same record).
 - ``/furnaces/{id}/{method}/tiles/{z}/{x}/{y}.png?vmax=0.05``: a 256 x 256 RGBA PNG tile (the
-  scheme is in ``pipeline.server.tiles``), colours of ``tasks.colormap`` with ``vmax`` metres
+  scheme is in ``furnace_wall.pipeline.server.tiles``), colours of ``furnace_wall.tasks.colormap`` with ``vmax`` metres
   (default 5 cm) of full red / blue, NaN and padding transparent.
 - ``/furnaces/{id}/{method}/value?theta=&z=``: the full-resolution difference at (theta radians,
   z metres along the axis), 404 outside the map, ``difference_m`` null where not observed.
@@ -46,10 +46,10 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from pipeline.server.auth import ALL_FURNACES, TokenTable
-from pipeline.server.registry import Furnace, FurnaceRegistry, MapSource
-from pipeline.server.tiles import ChunkCache, encode_png, render_tile, sample_value
-from tasks.colormap import colorize, lookup_table
+from furnace_wall.pipeline.server.auth import ALL_FURNACES, TokenTable
+from furnace_wall.pipeline.server.registry import Furnace, FurnaceRegistry, MapSource
+from furnace_wall.pipeline.server.tiles import ChunkCache, encode_png, render_tile, sample_value
+from furnace_wall.tasks.colormap import colorize, lookup_table
 
 log = logging.getLogger(__name__)
 
@@ -238,9 +238,9 @@ def create_app(stores: Sequence[str], tokens_file: str | None = None, *,
     ----------
     stores : sequence of str
         Furnace store paths or fsspec URLs; opened read-only now. Furnace ids are the folder
-        names without ``.zarr`` (``pipeline.server.registry``).
+        names without ``.zarr`` (``furnace_wall.pipeline.server.registry``).
     tokens_file : str, optional
-        A TOML tokens file (``pipeline.server.auth``); without one every furnace is public.
+        A TOML tokens file (``furnace_wall.pipeline.server.auth``); without one every furnace is public.
     config : ServerConfig, optional
         Cache size, thread and queue bounds, CORS origins.
 
@@ -407,7 +407,7 @@ def serve(stores: Sequence[str], host: str = "127.0.0.1", port: int = 8000,
     host, port : str, int
         Where to listen; the default is loopback only.
     tokens_file : str, optional
-        TOML bearer tokens per furnace (``pipeline.server.auth``).
+        TOML bearer tokens per furnace (``furnace_wall.pipeline.server.auth``).
     """
     import uvicorn
 

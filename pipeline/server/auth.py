@@ -26,7 +26,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from storage.errors import JobError
+from furnace_wall.storage.errors import JobError
 
 log = logging.getLogger(__name__)
 

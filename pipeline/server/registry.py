@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.server.tiles import MapArray, TileGrid
-from storage.errors import StoreError
-from storage.maps import difference_array, map_info, map_levels
-from storage.store import FurnaceStore
-from tasks.profile import profile_radius, segments_from_dicts
+from furnace_wall.pipeline.server.tiles import MapArray, TileGrid
+from furnace_wall.storage.errors import StoreError
+from furnace_wall.storage.maps import difference_array, map_info, map_levels
+from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.profile import profile_radius, segments_from_dicts
 
 log = logging.getLogger(__name__)
 

@@ -13,12 +13,12 @@ The zoom's extent is the coarsest level's size doubled ``z`` times::
 
     rows(z) = n_z(L) * 2**z        cols(z) = n_theta(L) * 2**z
 
-A level halves the one below it rounding up (``storage.maps``), so ``n_z(L - z) <= rows(z)``;
+A level halves the one below it rounding up (``furnace_wall.storage.maps``), so ``n_z(L - z) <= rows(z)``;
 the level's row 0 (the lowest z) sits on the extent's bottom edge and the up to ``2**z - 1``
 rows above its top are padding. This is the lead's "rows counted from the top of the level"
 with one change, made on purpose: counting from each level's own top would shift zoom levels
 against each other by up to ``2**L - 1`` full-resolution pixels (96 on a 20,000-row map), because
-the pyramid pairs rows from the bottom (``tasks.pyramid``). On this extent every zoom level is
+the pyramid pairs rows from the bottom (``furnace_wall.tasks.pyramid``). On this extent every zoom level is
 exactly twice the one above it, which is what a quadtree viewer (Leaflet) assumes, and
 position <-> (theta, z) is one formula at every zoom (see ``TileGrid``). Without padding (sizes a
 multiple of ``2**L``) the two readings agree.
@@ -45,8 +45,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from storage.maps import TILE, MapLevel
-from tasks.colormap import colorize
+from furnace_wall.storage.maps import TILE, MapLevel
+from furnace_wall.tasks.colormap import colorize
 
 try:  # ISA-L deflate: ~5x faster than zlib at level 1, same format (the `serve` extra has it)
     from isal import isal_zlib as _deflate

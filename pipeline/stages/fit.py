@@ -25,16 +25,16 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import JobConfig
-from pipeline.runner import Runner
-from pipeline.stages.sections import Pieces, Writes, gather_rows
-from storage.errors import FurnaceError
-from storage.store import FurnaceStore, SectionLayout, from_stored
-from tasks.axis import fit_axis
-from tasks.circles import fit_circles
-from tasks.frame import AxisFrame
-from tasks.profile import Segment, segments_from_dicts
-from tasks.surfaces import surface_class
+from furnace_wall.pipeline.config import JobConfig
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.stages.sections import Pieces, Writes, gather_rows
+from furnace_wall.storage.errors import FurnaceError
+from furnace_wall.storage.store import FurnaceStore, SectionLayout, from_stored
+from furnace_wall.tasks.axis import fit_axis
+from furnace_wall.tasks.circles import fit_circles
+from furnace_wall.tasks.frame import AxisFrame
+from furnace_wall.tasks.profile import Segment, segments_from_dicts
+from furnace_wall.tasks.surfaces import surface_class
 
 #: section points a fit task reads at most (whole planes). A staged task reads a range of
 #: every staged tile (228 at 446 M points), ~60 us a tile whatever its size: groups of 500 000
@@ -158,7 +158,7 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
         # imported here, while the circle tasks run (or already by warm_up), not at the top:
         # the workers import this module for circles_task, and scipy.optimize (the profile's
         # fits) cost each of them ~0.4 s of a cold run's circle fits
-        from tasks.segments import segment_profile
+        from furnace_wall.tasks.segments import segment_profile
     except BaseException:
         circles.cancel()
         raise
@@ -211,7 +211,7 @@ def warm_up(cfg: JobConfig) -> None:
     after the circle fits, with the raster pass waiting. Nothing it computes is kept; a
     failure leaves the loading to the stage itself."""
     try:
-        from tasks.segments import segment_profile
+        from furnace_wall.tasks.segments import segment_profile
 
         # a cylinder of radius 5 m with a fillet curving in above 1.5 m, 2 mm of noise
         rng = np.random.default_rng(0)

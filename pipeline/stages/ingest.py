@@ -1,7 +1,7 @@
 """The index and ingest stages: PTX text to ``points/<k>`` in whole Zarr chunks of whole columns.
 
 Index: one task per file makes one pass over its bytes and finds the byte offset of every
-column of every scan (``storage.ptx.index_ptx`` with one column per entry). The driver then
+column of every scan (``furnace_wall.storage.ptx.index_ptx`` with one column per entry). The driver then
 groups columns into chunks of about ``ingest.chunk_points`` points, so that an ingest task parses
 one chunk of one scan and writes exactly one Zarr chunk of each array: peak memory per task
 depends on the chunk size, never on the file size.
@@ -12,7 +12,7 @@ tasks while the other files are still being indexed.
 
 Read on, no index (:func:`ingest_link`): on a cluster, a fresh job of at least
 :data:`LINKED_FILES_PER_WORKER` files a worker, each of which looks like one scan to a probe of
-its first MiB (:func:`storage.ptx.probe_ptx`), is not indexed at all. Each file's chunks run as
+its first MiB (:func:`furnace_wall.storage.ptx.probe_ptx`), is not indexed at all. Each file's chunks run as
 a chain of tasks, each parsing its columns from the byte where the task before found them to
 start (its own parse finds where the next task's columns start), so every byte of PTX is read
 once instead of twice; the chains of all files run side by side, chunk 0 of every file first.
@@ -21,9 +21,9 @@ The last task of a file checks that only whitespace follows its scan; where a fi
 pass from scratch once every task has ended, since every later scan's number changes.
 
 With ``slicing`` (every job that goes on to the sections stage), an ingest task also parses the
-halo columns its tile needs (``tasks.slicing.tile_block_range``: one column before, two after),
+halo columns its tile needs (``furnace_wall.tasks.slicing.tile_block_range``: one column before, two after),
 slices its columns' wireframe while the points are in memory and stages the tile for the
-sections stage (``pipeline.stages.sections.stage_tile``), which then never reads ``points/``.
+sections stage (``furnace_wall.pipeline.stages.sections.stage_tile``), which then never reads ``points/``.
 """
 
 from __future__ import annotations
@@ -35,13 +35,13 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import JobConfig
-from pipeline.plancheck import check_disjoint
-from pipeline.runner import Runner
-from pipeline.stages.sections import TileJob, sections_origin, stage_tile
-from storage import ptx
-from storage.errors import PTXFormatError
-from storage.ptx import (
+from furnace_wall.pipeline.config import JobConfig
+from furnace_wall.pipeline.plancheck import check_disjoint
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.stages.sections import TileJob, sections_origin, stage_tile
+from furnace_wall.storage import ptx
+from furnace_wall.storage.errors import PTXFormatError
+from furnace_wall.storage.ptx import (
     FileProbe,
     ScanChunk,
     ScanHeader,
@@ -52,8 +52,8 @@ from storage.ptx import (
     read_columns,
     read_columns_from,
 )
-from storage.store import FurnaceStore, registration_origin
-from tasks.slicing import tile_block_range
+from furnace_wall.storage.store import FurnaceStore, registration_origin
+from furnace_wall.tasks.slicing import tile_block_range
 
 STAGE = "ingest"
 
@@ -83,7 +83,7 @@ class ChunkJob:
     """One ingest task: chunk ``chunk`` of scan ``plan.k``, read as columns [lo, hi) (the chunk
     plus the slicing halo) from the byte offsets of columns lo..hi (``column_offsets``: the task
     parses them in pieces as they are read); with ``sections_origin`` (the store's,
-    ``pipeline.stages.sections.sections_origin``), it also stages its sections tile."""
+    ``furnace_wall.pipeline.stages.sections.sections_origin``), it also stages its sections tile."""
 
     plan: ScanPlan
     chunk: int
@@ -376,9 +376,9 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
     finished. Returns the scans (in job order) and one result per chunk.
 
     On a cluster, a fresh job of enough files that each look like one scan
-    (:meth:`storage.ptx.FileProbe.one_scan_likely`) is read without an index pass: each task
+    (:meth:`furnace_wall.storage.ptx.FileProbe.one_scan_likely`) is read without an index pass: each task
     finds where the next one starts (:func:`ingest_link`), so every byte is read once. A file
-    that turns out to hold more (:class:`storage.ptx.TextAfterScan` at its scan's end) sends
+    that turns out to hold more (:class:`furnace_wall.storage.ptx.TextAfterScan` at its scan's end) sends
     the job back to the index pass, from scratch.
     """
     done = store.done_tasks(STAGE)

@@ -3,8 +3,8 @@
 1. *bin*: one task per point tile (a Zarr chunk of ``points/<k>``) reads its points once, takes
    them to the map frame and stages each point's pixel (a flat index into its *band*, a
    full-height strip of whole chunks around theta, computed once in float64), grouped by band
-   (``tasks.raster.band_order``), and beside it, per method, the float32 difference to that
-   method's reference surface, NaN past the threshold (``tasks.raster.kept_differences``): the
+   (``furnace_wall.tasks.raster.band_order``), and beside it, per method, the float32 difference to that
+   method's reference surface, NaN past the threshold (``furnace_wall.tasks.raster.kept_differences``): the
    pixels are shared by all methods; the driver creates the map arrays while these run;
 2. *band*: one task per band gathers that band's points from every staged tile, once for all
    methods, keeps each method's difference of smallest magnitude per pixel, and writes the
@@ -28,16 +28,16 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import JobConfig
-from pipeline.plancheck import check_disjoint
-from pipeline.runner import Pending, Runner
-from storage import maps
-from storage.quicklook import quicklook_png
-from storage.store import FurnaceStore
-from tasks.frame import AxisFrame
-from tasks.profile import profile_radius, segments_from_dicts
-from tasks.pyramid import downsample2, pyramid_shapes
-from tasks.raster import (
+from furnace_wall.pipeline.config import JobConfig
+from furnace_wall.pipeline.plancheck import check_disjoint
+from furnace_wall.pipeline.runner import Pending, Runner
+from furnace_wall.storage import maps
+from furnace_wall.storage.quicklook import quicklook_png
+from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.frame import AxisFrame
+from furnace_wall.tasks.profile import profile_radius, segments_from_dicts
+from furnace_wall.tasks.pyramid import downsample2, pyramid_shapes
+from furnace_wall.tasks.raster import (
     STRIP,
     MapGrid,
     band_order,
@@ -49,10 +49,10 @@ from tasks.raster import (
     rasterize_pixels_min_abs,
     strips_to_block,
 )
-from tasks.surfaces import surface_class
+from furnace_wall.tasks.surfaces import surface_class
 
 STAGE = "raster"
-#: how the staged pixels index a band (``tasks.raster.band_order``): a resumed stage reuses
+#: how the staged pixels index a band (``furnace_wall.tasks.raster.band_order``): a resumed stage reuses
 #: staged tiles of this layout only
 PIXEL_LAYOUT = f"strips-{STRIP}"
 QUICKLOOK_WIDTH = 2000

@@ -4,15 +4,15 @@
    plus ``halo`` columns of each neighbour (periodic in theta), rebuilds the method's reference
    surface for the pixel areas, and reduces each kind (wearing, scaffolding) to its finished
    regions plus the partial sums of the components touching its border columns
-   (``tasks.regions.band_partials``);
+   (``furnace_wall.tasks.regions.band_partials``);
 2. *merge* (driver, small): partials are joined across band borders and theta = 0, regions
    smaller than the minimum area dropped, the rest numbered by volume
-   (``tasks.regions.merge_partials``, ``number_regions``);
+   (``furnace_wall.tasks.regions.merge_partials``, ``number_regions``);
 3. the table is written to the group ``regions/<method>``: attributes ``regions`` (the list of
    region records), ``min_depth_m``, ``min_area_m2``, ``gap_px`` and ``gap_m``.
 
 The region rules (bridging NaN gaps, filled holes, areas on the reference surface) are in
-``tasks.regions``. The result does not depend on the band width or the number of workers.
+``furnace_wall.tasks.regions``. The result does not depend on the band width or the number of workers.
 """
 
 from __future__ import annotations
@@ -27,12 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import JobConfig
-from pipeline.runner import Runner
-from storage import maps
-from storage.errors import StoreError
-from storage.store import FurnaceStore
-from tasks.regions import (
+from furnace_wall.pipeline.config import JobConfig
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.storage import maps
+from furnace_wall.storage.errors import StoreError
+from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.regions import (
     DEFAULT_GAP_M,
     DEFAULT_MIN_AREA_M2,
     DEFAULT_MIN_DEPTH_M,
@@ -47,7 +47,7 @@ from tasks.regions import (
     merge_partials,
     number_regions,
 )
-from tasks.surfaces import surface_class
+from furnace_wall.tasks.surfaces import surface_class
 
 #: pixels (height x width incl. halo) a band task holds at most (~20 bytes each at the peak).
 #: A band decodes its neighbours' whole chunk columns for its halo, so narrow bands decode
@@ -165,7 +165,7 @@ def compute_regions(
     """The numbered regions of ``maps/<method>`` (largest volume first), computed from the map.
 
     Parameters are those of :func:`plan_regions`; the bands run on ``runner``. Raises
-    :class:`~storage.errors.StoreError` when the store has no such map or reference surface.
+    :class:`~furnace_wall.storage.errors.StoreError` when the store has no such map or reference surface.
     """
     regions, _plan = _compute(store, method, runner, min_depth_m=min_depth_m,
                               min_area_m2=min_area_m2, gap_m=gap_m, gap_px=gap_px,

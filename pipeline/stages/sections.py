@@ -24,12 +24,12 @@ from typing import overload
 
 import numpy as np
 
-from pipeline.config import JobConfig
-from pipeline.plancheck import check_disjoint
-from pipeline.runner import Pending, Runner
-from storage.errors import StoreError
-from storage.store import POINT_DTYPE, FurnaceStore, from_stored, to_stored
-from tasks.slicing import slice_grid, sort_offsets_by_plane, tile_block_range
+from furnace_wall.pipeline.config import JobConfig
+from furnace_wall.pipeline.plancheck import check_disjoint
+from furnace_wall.pipeline.runner import Pending, Runner
+from furnace_wall.storage.errors import StoreError
+from furnace_wall.storage.store import POINT_DTYPE, FurnaceStore, from_stored, to_stored
+from furnace_wall.tasks.slicing import slice_grid, sort_offsets_by_plane, tile_block_range
 
 STAGE = "sections"
 
@@ -334,7 +334,7 @@ class Writes:
     ``sections/``. ``start`` submits the writes at the lowest priority, so that a worker
     writes only when no other task is ready (while the driver fits the axis, segments and
     surfaces, at the stage borders); ``wait`` (and ``cancel``) as
-    :class:`pipeline.runner.Pending`'s, and once every chunk is written the staged tiles are
+    :class:`furnace_wall.pipeline.runner.Pending`'s, and once every chunk is written the staged tiles are
     removed."""
 
     def __init__(self, runner: Runner, store: FurnaceStore, outputs: list[tuple[int, Pieces]],

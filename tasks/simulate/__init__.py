@@ -1,8 +1,8 @@
 """The furnace simulator's compute: the true wall, the ray caster and the presets."""
 
-from tasks.simulate.presets import PRESETS, SimScan, Simulation, paper_model, simulate
-from tasks.simulate.raycast import HIT_NAMES, ScannerModel, Scene, cast_scan
-from tasks.simulate.wall import (
+from furnace_wall.tasks.simulate.presets import PRESETS, SimScan, Simulation, paper_model, simulate
+from furnace_wall.tasks.simulate.raycast import HIT_NAMES, ScannerModel, Scene, cast_scan
+from furnace_wall.tasks.simulate.wall import (
     CORE_FRACTION,
     Distortion,
     DistortionTerm,

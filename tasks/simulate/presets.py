@@ -34,7 +34,7 @@ the deterioration (patch sizes and depths, distortion amplitudes) is multiplied 
 and gets more of them (14 * scale^2). The default point count is 4 M * scale^2.
 
 Heights: every z (segments, patches, distortion origin, scanner heights in truth.json) is a
-map-frame height of :mod:`tasks.frame` about the true axis, taken from ``AxisFrame`` itself
+map-frame height of :mod:`furnace_wall.tasks.frame` about the true axis, taken from ``AxisFrame`` itself
 (the height of the axis point plus the distance along the axis), so it follows that module's
 convention (today: the distance along the axis from where it crosses world height 0).
 
@@ -51,10 +51,10 @@ from typing import Any
 
 import numpy as np
 
-from tasks.frame import AxisFrame
-from tasks.profile import Segment, profile_radius
-from tasks.simulate.raycast import WALL, ScannerModel, Scene, cast_scan
-from tasks.simulate.wall import (
+from furnace_wall.tasks.frame import AxisFrame
+from furnace_wall.tasks.profile import Segment, profile_radius
+from furnace_wall.tasks.simulate.raycast import WALL, ScannerModel, Scene, cast_scan
+from furnace_wall.tasks.simulate.wall import (
     Distortion,
     DistortionTerm,
     Patch,
@@ -89,7 +89,7 @@ class SimScan:
     ``intensity`` (columns, rows) float32 in [0, 1] (0.5 where missing); ``matrix`` (4, 4) the
     registration, world = [x y z 1] . matrix (rows 0-2 the scanner axes in world, row 3 the
     position); ``hit`` (columns, rows) uint8, what each ray hit (0 missing, 1 wall, 2 floor,
-    3 pipe, 4 platform: ``tasks.simulate.raycast.HIT_NAMES``).
+    3 pipe, 4 platform: ``furnace_wall.tasks.simulate.raycast.HIT_NAMES``).
     """
 
     xyz: np.ndarray

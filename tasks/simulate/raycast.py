@@ -40,8 +40,8 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_parallel
-from tasks.simulate.wall import (
+from furnace_wall.tasks._jit import ngjit, ngjit_parallel
+from furnace_wall.tasks.simulate.wall import (
     BOX_MARGIN_M,
     H_CELLINV,
     H_CELLW,

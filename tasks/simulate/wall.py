@@ -1,10 +1,10 @@
 """The simulated furnace wall: radius profile, as-built distortion and deterioration patches.
 
-The wall lives in the map frame of :mod:`tasks.frame` (theta, z, r about the true axis)::
+The wall lives in the map frame of :mod:`furnace_wall.tasks.frame` (theta, z, r about the true axis)::
 
     r_wall(theta, z) = R(z) + distortion(theta, z) + deterioration(theta, z)
 
-- ``R(z)`` is the radius profile of :mod:`tasks.profile` segments;
+- ``R(z)`` is the radius profile of :mod:`furnace_wall.tasks.profile` segments;
 - the distortion is a sum of terms ``A sin(n theta + phi) sin(2 pi (z - z0) / L + psi)`` with a
   whole wave number ``n`` so the wall closes at theta = 0;
 - the deterioration is a set of non-overlapping patches, positive = wearing (the wall farther
@@ -35,8 +35,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from tasks._jit import ngjit
-from tasks.profile import Segment, profile_radius, segments_from_dicts
+from furnace_wall.tasks._jit import ngjit
+from furnace_wall.tasks.profile import Segment, profile_radius, segments_from_dicts
 
 #: full depth over this fraction of each half-size, a raised-cosine taper beyond
 CORE_FRACTION = 0.6
@@ -361,7 +361,7 @@ def _distorted_walls(segments: Sequence[Segment], distortion: Distortion, theta:
                      z: np.ndarray, ht: float, hz: float) -> tuple[np.ndarray, ...]:
     """R(z) + distortion_radius at (theta, z), (theta +- ht, z) and (theta, z +- hz), for a grid
     ``theta`` of shape (m, n) and its column heights ``z`` of shape (n,): equal bit for bit to
-    :func:`distortion_radius` and :func:`~tasks.profile.profile_radius` on the broadcast grids,
+    :func:`distortion_radius` and :func:`~furnace_wall.tasks.profile.profile_radius` on the broadcast grids,
     with each sine of theta taken once and each of z once a column."""
     thetas = (theta, theta + ht, theta - ht)
     heights = (z, z + hz, z - hz)
@@ -602,7 +602,7 @@ def pack_wall(model: WallModel | Mapping[str, Any]) -> WallArrays:
 
 @ngjit
 def _segment_at(z, W):  # pragma: no cover - compiled
-    """Index of the segment holding z (as ``tasks.profile.segment_index``)."""
+    """Index of the segment holding z (as ``furnace_wall.tasks.profile.segment_index``)."""
     n = int(W[H_NSEG])
     o = int(W[H_OSEG]) + 2
     k = 0

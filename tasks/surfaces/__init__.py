@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from importlib import import_module
 
-from tasks.surfaces.base import ReferenceSurface
+from furnace_wall.tasks.surfaces.base import ReferenceSurface
 
 _MODULES = {
-    "nominal": ("tasks.surfaces.nominal", "NominalSurface"),
-    "strips": ("tasks.surfaces.strips", "StripSurface"),
-    "bspline": ("tasks.surfaces.bspline", "BSplineSurface"),
-    "robust": ("tasks.surfaces.robust", "RobustSurface"),
+    "nominal": ("furnace_wall.tasks.surfaces.nominal", "NominalSurface"),
+    "strips": ("furnace_wall.tasks.surfaces.strips", "StripSurface"),
+    "bspline": ("furnace_wall.tasks.surfaces.bspline", "BSplineSurface"),
+    "robust": ("furnace_wall.tasks.surfaces.robust", "RobustSurface"),
 }
 
 

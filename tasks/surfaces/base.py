@@ -1,6 +1,6 @@
 """The reference-surface interface that every method (nominal, strips, bspline, robust) implements.
 
-A reference surface lives in the map frame (``tasks.frame``): it gives the reference radius
+A reference surface lives in the map frame (``furnace_wall.tasks.frame``): it gives the reference radius
 R(theta, z) of the undeteriorated wall and its partial derivatives, from which the signed
 difference of a measured point along the surface normal follows (positive = wearing, the point
 lies farther from the axis than the reference).
@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tasks.profile import Segment
+from furnace_wall.tasks.profile import Segment
 
 
 def flat_points(theta_rad: np.ndarray, z_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
@@ -80,7 +80,7 @@ class ReducibleFit(abc.ABC):
     whether the fit is done; :meth:`finish` builds the surface. States and partials are small
     (control-point sized) and picklable. ``fit_in_memory`` runs the same sequence on arrays in
     one process and must give the same result up to rounding; the pipeline uses it on its
-    bounded sample of section points (``pipeline.stages.fit``).
+    bounded sample of section points (``furnace_wall.pipeline.stages.fit``).
     """
 
     @abc.abstractmethod

@@ -1,16 +1,16 @@
 """The ``bspline`` reference surface: one bicubic B-spline r = S(theta, z) per segmented region.
 
 The paper's method (seed-paper.md section 3.3, eq. 4), in cylindrical coordinates about the map
-axis (``tasks.frame``):
+axis (``furnace_wall.tasks.frame``):
 
-- **Regions.** One surface per profile segment (``tasks.profile``: cylinder, cone, torus), over
+- **Regions.** One surface per profile segment (``furnace_wall.tasks.profile``: cylinder, cone, torus), over
   the segment's z range, as the paper segments the unrolled wall into regions: a single spline
   stretched across a cylinder-cone kink smooths it away and leaves centimetre residuals along it
-  that read as deterioration. A point belongs to the region ``tasks.profile.segment_index`` gives
+  that read as deterioration. A point belongs to the region ``furnace_wall.tasks.profile.segment_index`` gives
   (the end regions take the points below and above the profile), and is evaluated on that
   region's surface, its end polynomials extended past the region's z range.
 - **Surface.** Bicubic B-spline, periodic and uniform in theta (no seam at 0 / 2 pi: value and
-  derivatives are continuous there), clamped and uniform in z (``tasks.surfaces.spline_basis``);
+  derivatives are continuous there), clamped and uniform in z (``furnace_wall.tasks.surfaces.spline_basis``);
   default 8 x 8 knot spans per region (8 x 11 control points).
 - **What is fitted: the radius.** The paper fits S(u, v) to the points p_i in space with
   (u_i, v_i) = (theta_i, zeta_i); here S is scalar and fits r_i at (theta_i, z_i), i.e.
@@ -27,7 +27,7 @@ axis (``tasks.frame``):
 - **Fit.** One pass of normal equations (linear least squares), solved per region by banded
   Cholesky (``spline_basis.solve_penalised``). The normal equations are sums over chunks of points
   (:class:`BSplineFit`, a ``ReducibleFit``), so a caller can stream the points; the pipeline
-  fits in memory on its bounded sample of section points (``pipeline.stages.fit``).
+  fits in memory on its bounded sample of section points (``furnace_wall.pipeline.stages.fit``).
   One deviation, ``regate`` (default on): if the first pass dropped any point, a second pass
   applies the same gate about the first pass's surface instead of the initial profile. The
   gate about a surface of revolution cuts off the crests of a distortion larger than
@@ -45,10 +45,10 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_inline
-from tasks.profile import Segment
-from tasks.surfaces.base import ReducibleFit, ReferenceSurface, flat_points
-from tasks.surfaces.spline_basis import (
+from furnace_wall.tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks.profile import Segment
+from furnace_wall.tasks.surfaces.base import ReducibleFit, ReferenceSurface, flat_points
+from furnace_wall.tasks.surfaces.spline_basis import (
     DIFF_BLOCK,
     SplineGrid,
     SplineMoments,
@@ -142,7 +142,7 @@ class BSplineSurface(ReferenceSurface):
         Parameters
         ----------
         segments : sequence of Segment
-            The initial profile (``tasks.profile``); one region per segment.
+            The initial profile (``furnace_wall.tasks.profile``); one region per segment.
         n_theta_spans, n_z_spans : int
             Knot spans per region around (>= 4) and along z (>= 1); the paper's 8 x 8.
         lam : float

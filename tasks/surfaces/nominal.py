@@ -8,7 +8,7 @@ axis DIRECTION fixed to the centre line (the
 map frame's z axis), as the paper does because short segments make the direction unstable. The
 axis POSITION is free: every segment gets its own offset (a, b) from the map axis (metres along
 the map frame's e1, e2), so a fitted surface is an offset surface of revolution
-(``tasks.surfaces.revolution``) and the nominal surface may jump at segment borders, as the
+(``furnace_wall.tasks.surfaces.revolution``) and the nominal surface may jump at segment borders, as the
 paper's does.
 
 The distance functions minimised (exactly these forms)
@@ -38,7 +38,7 @@ horizontal position p' (metres) and u = |p' - c| its distance from the segment's
 
   This equals cos(psi) (u^2 - R(z)^2) / (2 R(z)). Free: rho, phi, kappa, s (4 parameters: the
   axis offset, the radius at z_ref and the slope).
-- **torus** (``tasks.profile`` semantics: tube centre circle at height center_z and radius
+- **torus** (``furnace_wall.tasks.profile`` semantics: tube centre circle at height center_z and radius
   center_r about the axis, tube radius A, sign +1 when the wall is the outer half of the tube):
   the meridian section is a circle, and we use the faithful circle form in the meridian
   half-plane, with the exact horizontal distance u = |p' - (a, b)| (regular: u is the wall radius,
@@ -73,10 +73,10 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_inline
-from tasks.profile import Segment
-from tasks.surfaces.base import ReferenceSurface
-from tasks.surfaces.revolution import (
+from furnace_wall.tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks.profile import Segment
+from furnace_wall.tasks.surfaces.base import ReferenceSurface
+from furnace_wall.tasks.surfaces.revolution import (
     evaluate_offset_profile,
     offset_profile_difference,
     segment_table,
@@ -300,7 +300,7 @@ class NominalSurface(ReferenceSurface):
         theta_rad, z_m, r_m : 1-D float64 arrays of equal length
             Section points in the map frame.
         segments : sequence of Segment
-            The initial segments (``tasks.profile``), about the map axis.
+            The initial segments (``furnace_wall.tasks.profile``), about the map axis.
         outlier_m, max_points, trim_m, min_points
             See :func:`fit_segment` and :func:`select_segment_points`.
         """

@@ -1,8 +1,8 @@
 """Surfaces of revolution (cylinder, cone, torus) whose axis is parallel to the map axis, offset.
 
 A segment surface has its own axis: the line parallel to the map's z axis through the point
-(a, b) of the map's horizontal plane (metres, along e1 and e2 of ``tasks.frame``). About that axis
-it is a radius profile rho(z) of ``tasks.profile.Segment`` semantics (cylinder, cone, torus with
+(a, b) of the map's horizontal plane (metres, along e1 and e2 of ``furnace_wall.tasks.frame``). About that axis
+it is a radius profile rho(z) of ``furnace_wall.tasks.profile.Segment`` semantics (cylinder, cone, torus with
 the parameters ``Segment`` documents). The map, though, measures radii from its own axis, so the
 reference radius along the ray at angle theta and height z is where that ray meets the surface:
 
@@ -42,8 +42,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_ieee, ngjit_inline
-from tasks.profile import Segment
+from furnace_wall.tasks._jit import ngjit, ngjit_ieee, ngjit_inline
+from furnace_wall.tasks.profile import Segment
 
 KIND_CODES = {"cylinder": 0, "cone": 1, "torus": 2}
 TABLE_COLUMNS = ("kind", "z_min", "z_max", "p0", "p1", "p2", "p3", "a_m", "b_m")

@@ -3,7 +3,7 @@
 Beyond the paper. The reference radius is R(theta, z) = R0(z) + c(theta, z):
 
 - **R0(z), the profile**: the segments' own cylinders, cones and tori
-  (``tasks.profile.profile_radius``, ``segment_index`` semantics), made continuous by
+  (``furnace_wall.tasks.profile.profile_radius``, ``segment_index`` semantics), made continuous by
   construction. At every border the two neighbours are made to meet at the mean of their two
   radii there: each segment gets a linear correction in z that moves its two ends onto its
   borders' meeting radii (the bottom of the first segment and the top of the last stay put).
@@ -11,7 +11,7 @@ Beyond the paper. The reference radius is R(theta, z) = R0(z) + c(theta, z):
   the spline absorbs anyway; without them a jump of the initial estimates at a border would be
   a step that no smooth correction can follow.
 - **c(theta, z), the correction**: ONE bicubic B-spline over the whole wall's z range
-  (``tasks.surfaces.spline_basis``: periodic and uniform around, clamped along z) fitted to
+  (``furnace_wall.tasks.surfaces.spline_basis``: periodic and uniform around, clamped along z) fitted to
   r - R0(z), with the same second-difference penalty as the paper's eq. 4,
   n lambda / (m_u m_v), n = the sum of the pass's weights.
 - **Knots from the largest feature to find** (the paper's open point: "the adequate number of
@@ -72,10 +72,10 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_inline
-from tasks.profile import Segment, segments_from_dicts
-from tasks.surfaces.base import ReducibleFit, ReferenceSurface, flat_points
-from tasks.surfaces.spline_basis import (
+from furnace_wall.tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks.profile import Segment, segments_from_dicts
+from furnace_wall.tasks.surfaces.base import ReducibleFit, ReferenceSurface, flat_points
+from furnace_wall.tasks.surfaces.spline_basis import (
     DIFF_BLOCK,
     SplineGrid,
     SplineMoments,
@@ -210,7 +210,7 @@ class RobustSurface(ReferenceSurface):
         Parameters
         ----------
         segments : sequence of Segment
-            The profile (``tasks.profile``), bottom to top.
+            The profile (``furnace_wall.tasks.profile``), bottom to top.
         max_feature_m : float
             The largest deterioration to find (metres); sets the knots with ``knot_factor``.
         knot_factor : float

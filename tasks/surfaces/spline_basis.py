@@ -50,8 +50,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.polynomial import polynomial as P
 
-from tasks._jit import ngjit, ngjit_inline
-from tasks.profile import Segment
+from furnace_wall.tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks.profile import Segment
 
 TWO_PI = 2.0 * math.pi
 #: points per block of the fused difference kernels (L1-resident buffers: the surfaces of a
@@ -827,7 +827,7 @@ def profile_table(segments: Sequence[Segment],
 
 @ngjit_inline
 def _profile_at(tab, z):  # pragma: no cover - compiled
-    """R(z) and dR/dz of a profile table (``tasks.profile`` formulas, ``segment_index`` rows)."""
+    """R(z) and dR/dz of a profile table (``furnace_wall.tasks.profile`` formulas, ``segment_index`` rows)."""
     k = 0
     last = tab.shape[0] - 1
     while k < last and z >= tab[k, 2]:

@@ -15,7 +15,7 @@ below runs from one centre to the next. Strip indices wrap modulo K.
 Fit (paper eq. 2)
 -----------------
 For every segment of the profile and every strip a surface of the segment's type (an offset
-surface of revolution, ``tasks.surfaces.nominal``) is fitted by nominal's faithful least squares
+surface of revolution, ``furnace_wall.tasks.surfaces.nominal``) is fitted by nominal's faithful least squares
 to ALL the segment's points, with weight ``weight`` (paper: w = 100) on the points inside the
 strip and 1 on the others::
 
@@ -59,7 +59,7 @@ a distortion around the wall but not along a segment: for the ``paper-small`` di
 differences (healthy RMS 4.9 cm against nominal's 5.1 cm), while 0.10 sin(2 theta) alone drops
 from 7.1 cm (nominal) to 0.8 cm. At 0.5 m amplitude strips fail either way (17 cm).
 
-Each strip's surface is stored as a ``tasks.surfaces.revolution.segment_table``; the tables of all
+Each strip's surface is stored as a ``furnace_wall.tasks.surfaces.revolution.segment_table``; the tables of all
 strips form one (K, n_segments, 9) array evaluated by one numba kernel (segment from z with
 ``segment_index`` semantics, then the offset-revolution ray formula of ``revolution``).
 """
@@ -73,11 +73,11 @@ from typing import Any
 
 import numpy as np
 
-from tasks._jit import ngjit, ngjit_inline
-from tasks.profile import Segment
-from tasks.surfaces.base import ReferenceSurface
-from tasks.surfaces.nominal import FittedSegment, fit_segment, select_segment_points
-from tasks.surfaces.revolution import segment_table, sincos
+from furnace_wall.tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks.profile import Segment
+from furnace_wall.tasks.surfaces.base import ReferenceSurface
+from furnace_wall.tasks.surfaces.nominal import FittedSegment, fit_segment, select_segment_points
+from furnace_wall.tasks.surfaces.revolution import segment_table, sincos
 
 logger = logging.getLogger(__name__)
 
@@ -354,7 +354,7 @@ class StripSurface(ReferenceSurface):
         theta_rad, z_m, r_m : 1-D float64 arrays of equal length
             Section points in the map frame (radians, metres, metres).
         segments : sequence of Segment
-            The initial segments (``tasks.profile``), about the map axis.
+            The initial segments (``furnace_wall.tasks.profile``), about the map axis.
         strips : int
             K, the number of strips (>= 2).
         weight : float
@@ -364,14 +364,14 @@ class StripSurface(ReferenceSurface):
             (1: every theta lies in exactly two strips).
         max_points : int
             Points per segment the fits use at most (a deterministic stride,
-            :func:`~tasks.surfaces.nominal.select_segment_points`).
+            :func:`~furnace_wall.tasks.surfaces.nominal.select_segment_points`).
         others_stride : int, optional
             A strip's fit uses all its own selected points and every m-th of the others with
             weight m (eq. 2 in expectation); None: m = round(others / own), so both halves are
             about equal (K = 16, overlap 1: m = 7); 1: exactly eq. 2 on all selected points.
         outlier_m, trim_m, min_points
             Point selection and the minimum point count, as in
-            :func:`~tasks.surfaces.nominal.fit_segment`.
+            :func:`~furnace_wall.tasks.surfaces.nominal.fit_segment`.
 
         Returns
         -------

@@ -9,9 +9,9 @@ import sys
 
 import pytest
 
-from pipeline.batch import load_manifest
-from pipeline.simulate import write_simulation
-from storage.errors import JobError
+from furnace_wall.pipeline.batch import load_manifest
+from furnace_wall.pipeline.simulate import write_simulation
+from furnace_wall.storage.errors import JobError
 
 
 def test_one_bad_furnace_fails_alone(tmp_path):
@@ -24,7 +24,7 @@ def test_one_bad_furnace_fails_alone(tmp_path):
     manifest.write_text('[batch]\nsummary = "summary.json"\n\n[[furnace]]\njob = "bf1/job.toml"\n'
                         '\n[[furnace]]\njob = "bf2/job.toml"\n')
     env = {**os.environ, "FURNACE_NO_PROGRESS": "1"}
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "batch", str(manifest),
+    res = subprocess.run([sys.executable, "-m", "furnace_wall.pipeline.cli", "batch", str(manifest),
                           "--scheduler", "threads"], capture_output=True, text=True, env=env,
                          timeout=600)
     assert res.returncode == 1, res.stderr

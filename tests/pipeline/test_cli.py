@@ -13,7 +13,7 @@ ENV = {**os.environ, "FURNACE_NO_PROGRESS": "1"}
 
 
 def furnace(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "furnace_wall.pipeline.cli", *map(str, args)], cwd=cwd,
                           capture_output=True, text=True, env=ENV, timeout=600)
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.config import job_toml, load_job
-from storage.errors import JobError
+from furnace_wall.pipeline.config import job_toml, load_job
+from furnace_wall.storage.errors import JobError
 
 
 def write(tmp_path, text):

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.config import load_job
-from pipeline.job import run_job
-from pipeline.runner import Runner
-from pipeline.simulate import write_simulation
-from storage import maps
-from storage.store import FurnaceStore
+from furnace_wall.pipeline.config import load_job
+from furnace_wall.pipeline.job import run_job
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.simulate import write_simulation
+from furnace_wall.storage import maps
+from furnace_wall.storage.store import FurnaceStore
 
 ENV = {**os.environ, "FURNACE_NO_PROGRESS": "1"}
 
@@ -91,7 +91,7 @@ def test_same_map_on_a_multi_process_cluster(paper_job, clean_map, tmp_path):
         with Client(f"tcp://127.0.0.1:{port}", timeout=60) as c:
             c.wait_for_workers(2, timeout=120)
         store = tmp_path / "remote.zarr"
-        res = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(paper_job.job),
+        res = subprocess.run([sys.executable, "-m", "furnace_wall.pipeline.cli", "run", str(paper_job.job),
                               "--out", str(store), "--scheduler", f"tcp://127.0.0.1:{port}"],
                              env=ENV, capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr
@@ -130,7 +130,7 @@ def test_full_job_through_s3(tmp_path):
         job.write_text("[job]\nscans = [" + ", ".join(
             f'"s3://furnaces/bf/scans/{p.name}"' for p in files.scans)
             + ']\nstore = "s3://furnaces/bf/bf.zarr"\nseed = 2\n')
-        res = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(job),
+        res = subprocess.run([sys.executable, "-m", "furnace_wall.pipeline.cli", "run", str(job),
                               "--scheduler", "threads"], env=env, capture_output=True,
                              text=True, timeout=600)
         assert res.returncode == 0, res.stderr
@@ -148,7 +148,7 @@ def test_full_job_through_s3(tmp_path):
 @pytest.mark.parametrize("stage", ["ingest", "sections", "raster"])
 def test_killed_job_resumes_to_the_same_map(paper_job, clean_map, tmp_path, stage):
     store = tmp_path / "killed.zarr"
-    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(paper_job.job), "--out", str(store),
+    cmd = [sys.executable, "-m", "furnace_wall.pipeline.cli", "run", str(paper_job.job), "--out", str(store),
            "--scheduler", "sync"]
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -208,7 +208,7 @@ def test_data_error_on_a_cluster_names_stage_scan_and_chunk(paper_job, tmp_path)
     bad = tmp_path / "bad.ptx"
     bad.write_text("".join(lines))
     store = tmp_path / "bad.zarr"
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(bad), "--out",
+    res = subprocess.run([sys.executable, "-m", "furnace_wall.pipeline.cli", "run", str(bad), "--out",
                           str(store), "--workers", "2"], env=ENV, capture_output=True,
                          text=True, timeout=600)
     assert res.returncode == 2, res.stderr
@@ -223,9 +223,9 @@ def test_data_error_on_a_cluster_names_stage_scan_and_chunk(paper_job, tmp_path)
 def test_a_failed_job_is_not_held_up_by_the_fit_warm_up(paper_job, tmp_path, monkeypatch):
     """The fit stage's code loads in a thread while the workers ingest; bad input stops the
     job at once all the same (the thread is waited for a short while only)."""
-    from pipeline import job as job_module
-    from pipeline.stages import fit as fit_stage
-    from storage.errors import FurnaceError
+    from furnace_wall.pipeline import job as job_module
+    from furnace_wall.pipeline.stages import fit as fit_stage
+    from furnace_wall.storage.errors import FurnaceError
 
     release = threading.Event()
     calls = []

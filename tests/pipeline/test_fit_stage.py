@@ -9,15 +9,15 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.config import load_job
-from pipeline.job import run_job
-from pipeline.runner import Runner
-from pipeline.simulate import write_simulation
-from pipeline.stages import fit as fit_stage
-from storage.store import FurnaceStore
-from tasks.frame import AxisFrame
-from tasks.profile import segments_from_dicts
-from tasks.surfaces import surface_class
+from furnace_wall.pipeline.config import load_job
+from furnace_wall.pipeline.job import run_job
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.simulate import write_simulation
+from furnace_wall.pipeline.stages import fit as fit_stage
+from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.frame import AxisFrame
+from furnace_wall.tasks.profile import segments_from_dicts
+from furnace_wall.tasks.surfaces import surface_class
 
 METHODS = ("nominal", "strips", "bspline", "robust")
 
@@ -90,8 +90,8 @@ def test_the_workers_circle_tasks_do_not_import_the_profile_fits():
     import subprocess
     import sys
 
-    code = ("import sys, pipeline.stages.fit; "
-            "sys.exit(int('scipy.optimize' in sys.modules or 'tasks.segments' in sys.modules))")
+    code = ("import sys, furnace_wall.pipeline.stages.fit; "
+            "sys.exit(int('scipy.optimize' in sys.modules or 'furnace_wall.tasks.segments' in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
 
 
@@ -126,15 +126,15 @@ def test_warm_up_loads_every_kernel_the_driver_fits_with(tmp_path):
 
     code = """
 import json, sys
-from pipeline.config import JobConfig
-from pipeline.stages import fit
-assert "tasks.segments" not in sys.modules
+from furnace_wall.pipeline.config import JobConfig
+from furnace_wall.pipeline.stages import fit
+assert "furnace_wall.tasks.segments" not in sys.modules
 cfg = JobConfig(scans=(), store="unused", methods=("nominal", "strips", "bspline", "robust"))
 fit.warm_up(cfg)
-import tasks.frame, tasks.segments, tasks.surfaces.nominal, tasks.surfaces.robust
-kernels = [tasks.frame.axis_components, tasks.frame.polar_in_place, tasks.segments._line_kernel,
-           tasks.segments._tube_kernel, tasks.segments._window_medians,
-           tasks.surfaces.nominal._lm_fit, tasks.surfaces.robust._robust_pass]
+import furnace_wall.tasks.frame, furnace_wall.tasks.segments, furnace_wall.tasks.surfaces.nominal, furnace_wall.tasks.surfaces.robust
+kernels = [furnace_wall.tasks.frame.axis_components, furnace_wall.tasks.frame.polar_in_place, furnace_wall.tasks.segments._line_kernel,
+           furnace_wall.tasks.segments._tube_kernel, furnace_wall.tasks.segments._window_medians,
+           furnace_wall.tasks.surfaces.nominal._lm_fit, furnace_wall.tasks.surfaces.robust._robust_pass]
 print(json.dumps({k.py_func.__qualname__: len(k.signatures) for k in kernels}))
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -9,11 +9,11 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.config import load_job
-from pipeline.job import run_job
-from pipeline.runner import Runner
-from pipeline.simulate import write_simulation
-from storage.store import FurnaceStore
+from furnace_wall.pipeline.config import load_job
+from furnace_wall.pipeline.job import run_job
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.simulate import write_simulation
+from furnace_wall.storage.store import FurnaceStore
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +34,8 @@ def sections(url: str) -> tuple[np.ndarray, ...]:
 def ingested_with_staged_tiles(cfg, runner) -> FurnaceStore:
     """A store whose ingest stage finished, slicing as it parsed (the staged tiles kept), as a
     run stopped right after ingest leaves it."""
-    from pipeline.job import open_or_create
-    from pipeline.stages import ingest as ingest_stage
+    from furnace_wall.pipeline.job import open_or_create
+    from furnace_wall.pipeline.stages import ingest as ingest_stage
 
     store, _ = open_or_create(cfg, force=False)
     slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
@@ -84,8 +84,8 @@ def test_a_lost_staged_tile_is_sliced_again(job, tmp_path):
 def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
     """A piece staged as float64 world metres (the previous staging, left by an interrupted
     run) gives the same sections bit for bit; one staged from another origin is converted."""
-    from pipeline.stages.sections import _staged_offsets, sections_origin
-    from storage.store import from_stored, to_stored
+    from furnace_wall.pipeline.stages.sections import _staged_offsets, sections_origin
+    from furnace_wall.storage.store import from_stored, to_stored
 
     ref = dataclasses.replace(job, store=str(tmp_path / "ref.zarr"))
     cfg = dataclasses.replace(job, store=str(tmp_path / "old.zarr"))

@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.config import load_job
-from pipeline.job import run_job
-from pipeline.runner import Runner
-from pipeline.simulate import write_simulation
-from pipeline.stages import ingest as ingest_stage
-from storage import ptx
-from storage.errors import PTXFormatError
-from storage.ptx import index_ptx
-from storage.store import FurnaceStore
+from furnace_wall.pipeline.config import load_job
+from furnace_wall.pipeline.job import run_job
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.simulate import write_simulation
+from furnace_wall.pipeline.stages import ingest as ingest_stage
+from furnace_wall.storage import ptx
+from furnace_wall.storage.errors import PTXFormatError
+from furnace_wall.storage.ptx import index_ptx
+from furnace_wall.storage.store import FurnaceStore
 
 # a valid scan of 3 x 2 points, small enough that a file holding it after its own scan still
 # looks like one scan to the probe

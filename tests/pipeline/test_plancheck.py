@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.plancheck import PlanError, check_disjoint
-from pipeline.stages.sections import Piece, split_pieces
+from furnace_wall.pipeline.plancheck import PlanError, check_disjoint
+from furnace_wall.pipeline.stages.sections import Piece, split_pieces
 
 
 def test_whole_disjoint_chunks_pass():

@@ -1,4 +1,4 @@
-"""How the raster stage cuts the map into bands (``pipeline.stages.raster.choose_band``)."""
+"""How the raster stage cuts the map into bands (``furnace_wall.pipeline.stages.raster.choose_band``)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from pipeline.stages.raster import BAND_BYTES, choose_band
+from furnace_wall.pipeline.stages.raster import BAND_BYTES, choose_band
 
 
 def busiest_naive(n_cols: int, band: int, workers: int) -> int:

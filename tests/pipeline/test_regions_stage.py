@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.config import JobConfig
-from pipeline.runner import Runner
-from pipeline.stages.regions import (
+from furnace_wall.pipeline.config import JobConfig
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.stages.regions import (
     CSV_COLUMNS,
     compute_regions,
     format_regions,
@@ -22,13 +22,13 @@ from pipeline.stages.regions import (
     regions_table,
     run_regions,
 )
-from storage import maps
-from storage.errors import StoreError
-from storage.store import FurnaceStore
-from tasks.profile import Segment
-from tasks.pyramid import pyramid_shapes
-from tasks.regions import RegionGrid, RegionRule, regions_of_map
-from tasks.surfaces.nominal import FittedSegment, NominalSurface
+from furnace_wall.storage import maps
+from furnace_wall.storage.errors import StoreError
+from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.profile import Segment
+from furnace_wall.tasks.pyramid import pyramid_shapes
+from furnace_wall.tasks.regions import RegionGrid, RegionRule, regions_of_map
+from furnace_wall.tasks.surfaces.nominal import FittedSegment, NominalSurface
 
 RADIUS_M = 3.0
 N_Z, N_THETA = 300, 1300          # not multiples of the 128-pixel chunks

@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.config import load_job
-from pipeline.job import run_job
-from pipeline.runner import Runner
-from pipeline.simulate import write_simulation
-from storage import maps
-from storage.store import FurnaceStore
-from tasks.frame import AxisFrame
+from furnace_wall.pipeline.config import load_job
+from furnace_wall.pipeline.job import run_job
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.simulate import write_simulation
+from furnace_wall.storage import maps
+from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.frame import AxisFrame
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +53,8 @@ def test_points_are_the_scans_in_world_coordinates(furnace_job):
 
 
 def test_points_are_stored_as_float32_offsets_within_2_um_of_the_text(furnace_job):
-    from storage.ptx import index_ptx, read_scan
-    from storage.store import registration_origin
+    from furnace_wall.storage.ptx import index_ptx, read_scan
+    from furnace_wall.storage.store import registration_origin
 
     files, cfg, _ = furnace_job
     store = FurnaceStore.open(cfg.store)
@@ -146,7 +146,7 @@ def test_pyramid_levels_are_nan_aware_means(furnace_job):
 
 
 def test_rerun_resumes_and_changed_parameters_are_refused(furnace_job):
-    from storage.errors import StoreError
+    from furnace_wall.storage.errors import StoreError
 
     _files, cfg, _ = furnace_job
     with Runner("sync") as runner:
@@ -160,7 +160,7 @@ def test_rerun_resumes_and_changed_parameters_are_refused(furnace_job):
 def test_a_store_of_an_older_format_is_not_resumed(furnace_job, tmp_path):
     import shutil
 
-    from storage.errors import StoreError
+    from furnace_wall.storage.errors import StoreError
 
     _files, cfg, _ = furnace_job
     old = cfg.replace(store=str(tmp_path / "old.zarr"))
@@ -178,7 +178,7 @@ def test_evaluate_scores_patches_and_regions_against_the_truth(furnace_job):
     import sys
 
     files, cfg, _ = furnace_job
-    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", cfg.store, "--truth",
+    out = subprocess.run([sys.executable, "-m", "furnace_wall.pipeline.cli", "evaluate", cfg.store, "--truth",
                           str(files.truth), "--json"], capture_output=True, text=True, check=True)
     scores = json.loads(out.stdout)["methods"]
     truth = json.loads(files.truth.read_text())

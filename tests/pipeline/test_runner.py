@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from pipeline.runner import Runner
-from storage.errors import FurnaceError
+from furnace_wall.pipeline.runner import Runner
+from furnace_wall.storage.errors import FurnaceError
 
 
 def slow_square(x: int, delay_s: float) -> int:
@@ -94,7 +94,7 @@ def test_chained_items_take_the_result_of_the_one_before(runner):
 def _worker_environment() -> dict[str, str | None]:
     import os
 
-    from pipeline.runner import WORKER_MALLOC
+    from furnace_wall.pipeline.runner import WORKER_MALLOC
 
     names = ("NUMBA_NUM_THREADS", "ZARR_THREADING__MAX_WORKERS", *WORKER_MALLOC)
     return {k: os.environ.get(k) for k in names}
@@ -122,7 +122,7 @@ def test_local_workers_are_single_threaded_and_keep_freed_memory():
     arrays for the next task: a 100 MB array (larger than glibc's highest mmap threshold) freed
     and allocated again is not faulted in again (with Dask's 64 KiB trim threshold, or glibc's
     defaults, every such array is fresh pages)."""
-    from pipeline.runner import WORKER_MALLOC
+    from furnace_wall.pipeline.runner import WORKER_MALLOC
 
     with Runner(None, workers=1) as r:
         env = r.client.run(_worker_environment)
@@ -154,7 +154,7 @@ def test_local_cluster_housekeeping_is_light_and_the_profiler_on_for_a_report(tm
     ticks, monitors and profiler took ~3 % of a core a worker on an idle cluster); a
     performance report needs the profiler, so it stays on then; the caller's own config is
     left as it was."""
-    from pipeline.runner import LOCAL_CLUSTER_CONFIG
+    from furnace_wall.pipeline.runner import LOCAL_CLUSTER_CONFIG
 
     before = _housekeeping()
     with Runner(None, workers=1) as r:
@@ -186,7 +186,7 @@ def test_the_driver_keeps_freed_memory_too():
     """A runner gives its own process the workers' malloc settings: on the local schedulers
     every task runs here, and on a cluster the driver's own arrays (the fits' sample in the map
     frame) were fresh pages each time."""
-    from pipeline.runner import keep_freed_memory
+    from furnace_wall.pipeline.runner import keep_freed_memory
 
     with Runner("sync"):
         first, second = _faults_of_two_arrays(100_000_000)

@@ -6,7 +6,7 @@ import pickle
 
 import numpy as np
 
-from pipeline.stages.sections import Piece, Pieces, TileJob, TileResult, layout, split_pieces
+from furnace_wall.pipeline.stages.sections import Piece, Pieces, TileJob, TileResult, layout, split_pieces
 
 
 def naive_layout(results, jobs):
@@ -61,7 +61,7 @@ def test_split_pieces_cover_every_row_once_per_chunk():
 
 
 def test_the_pieces_of_a_plane_group_are_those_of_its_rows():
-    from pipeline.stages.sections import Writes
+    from furnace_wall.pipeline.stages.sections import Writes
 
     rng = np.random.default_rng(11)
     jobs, results = [], []

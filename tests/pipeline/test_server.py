@@ -26,15 +26,15 @@ import pytest
 import uvicorn
 from PIL import Image
 
-from pipeline.server import ServerConfig, create_app
-from pipeline.server.auth import TokenTable
-from pipeline.server.registry import furnace_ids
-from pipeline.server.tiles import ChunkCache, TileGrid, encode_png, read_window
-from storage.errors import JobError, StoreError
-from storage.maps import MAP_CHUNK, create_map, difference_array, level_geometry, write_block
-from storage.store import FurnaceStore
-from tasks.colormap import colorize
-from tasks.pyramid import downsample2, pyramid_shapes
+from furnace_wall.pipeline.server import ServerConfig, create_app
+from furnace_wall.pipeline.server.auth import TokenTable
+from furnace_wall.pipeline.server.registry import furnace_ids
+from furnace_wall.pipeline.server.tiles import ChunkCache, TileGrid, encode_png, read_window
+from furnace_wall.storage.errors import JobError, StoreError
+from furnace_wall.storage.maps import MAP_CHUNK, create_map, difference_array, level_geometry, write_block
+from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.colormap import colorize
+from furnace_wall.tasks.pyramid import downsample2, pyramid_shapes
 
 REPO = Path(__file__).resolve().parents[2]
 SHAPE = (700, 1900)  # rows (z) x columns (theta): no size divides 256 or 512
@@ -541,7 +541,7 @@ def test_serves_a_store_it_cannot_write(tmp_path):
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()
-    serve = (f"from pipeline.server import serve; serve([{str(path)!r}], port={port}, "
+    serve = (f"from furnace_wall.pipeline.server import serve; serve([{str(path)!r}], port={port}, "
              f"log_level='warning')")
     probe = f"touch {path}/probe 2>/dev/null && exit 97"
     if os.geteuid() == 0:
@@ -587,7 +587,7 @@ def test_serves_a_store_it_cannot_write(tmp_path):
 
 
 def test_bounded_concurrency_answers_503_past_the_queue(stores, monkeypatch):
-    import pipeline.server.app as server_app
+    import furnace_wall.pipeline.server.app as server_app
 
     gate = threading.Event()
     real = server_app.render_tile

@@ -25,8 +25,8 @@ try:
 except ImportError:  # pytest's rootdir-less import mode
     from test_server import PIXEL_Z_M, SHAPE, Z_MIN_M, build_store, running  # type: ignore
 
-from pipeline.server import create_app
-from tasks.colormap import colorize
+from furnace_wall.pipeline.server import create_app
+from furnace_wall.tasks.colormap import colorize
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")

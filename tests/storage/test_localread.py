@@ -9,9 +9,9 @@ import fsspec
 import numpy as np
 import pytest
 
-import storage.localread as lr
-from storage.localread import ALIGN, RangeReader, aligned_buffer
-from storage.ptx import index_ptx, read_chunk, write_ptx
+import furnace_wall.storage.localread as lr
+from furnace_wall.storage.localread import ALIGN, RangeReader, aligned_buffer
+from furnace_wall.storage.ptx import index_ptx, read_chunk, write_ptx
 from tests.storage.test_ptx import _random_scan
 
 SIZE = 3 * lr.DIRECT_BLOCK + 12_345

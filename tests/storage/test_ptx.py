@@ -11,9 +11,9 @@ import fsspec
 import numpy as np
 import pytest
 
-import storage.ptx as ptx
-from storage.errors import PTXFormatError
-from storage.ptx import (
+import furnace_wall.storage.ptx as ptx
+from furnace_wall.storage.errors import PTXFormatError
+from furnace_wall.storage.ptx import (
     PTXScan,
     ScanHeader,
     TextAfterScan,

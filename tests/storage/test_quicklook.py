@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from storage.quicklook import render_quicklook, write_quicklook
+from furnace_wall.storage.quicklook import render_quicklook, write_quicklook
 
 H, W = 120, 300  # rows (z) x columns (theta); neither divides anything in particular
 

@@ -9,8 +9,8 @@ import fsspec
 import numpy as np
 import pytest
 
-from storage.errors import StoreError
-from storage.store import FurnaceStore, _inner_chunk, from_stored, to_stored
+from furnace_wall.storage.errors import StoreError
+from furnace_wall.storage.store import FurnaceStore, _inner_chunk, from_stored, to_stored
 
 
 @pytest.fixture(params=["local", "memory"])

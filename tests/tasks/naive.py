@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 # --------------------------------------------------------------------------------------------
-# tasks.slicing
+# furnace_wall.tasks.slicing
 
 
 def _slicing_point(xyz: np.ndarray, c: int, j: int) -> tuple[float, float, float] | None:

@@ -1,13 +1,13 @@
-"""Tests of tasks.axis: the robust centre line through the circle centres."""
+"""Tests of furnace_wall.tasks.axis: the robust centre line through the circle centres."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from tasks import axis
-from tasks.axis import fit_axis
-from tasks.frame import AxisFrame
+from furnace_wall.tasks import axis
+from furnace_wall.tasks.axis import fit_axis
+from furnace_wall.tasks.frame import AxisFrame
 
 
 def centres(seed: int, *, m: int = 460, outliers: float = 0.2, noise_m: float = 0.001,

@@ -1,4 +1,4 @@
-"""Tests of the spline basis (``tasks.surfaces.spline_basis``) and the ``bspline`` surface."""
+"""Tests of the spline basis (``furnace_wall.tasks.surfaces.spline_basis``) and the ``bspline`` surface."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.interpolate import BSpline
 
-from tasks.profile import Segment, profile_radius
-from tasks.surfaces import surface_class
-from tasks.surfaces.bspline import BSplineFit, BSplineSurface
-from tasks.surfaces.spline_basis import (
+from furnace_wall.tasks.profile import Segment, profile_radius
+from furnace_wall.tasks.surfaces import surface_class
+from furnace_wall.tasks.surfaces.bspline import BSplineFit, BSplineSurface
+from furnace_wall.tasks.surfaces.spline_basis import (
     SplineGrid,
     accumulate_moments,
     evaluate_profile_table,
@@ -375,7 +375,7 @@ def test_fused_difference_is_the_base_formula(n):
     """``BSplineSurface.difference`` (fused, in blocks of 256 points) against the interface's
     formula from ``evaluate``, over three regions with their own control points, heights past
     the ends, NaN inputs."""
-    from tasks.surfaces.bspline import BSplineRegion
+    from furnace_wall.tasks.surfaces.bspline import BSplineRegion
 
     rng = np.random.default_rng(n)
     regions = []
@@ -391,7 +391,7 @@ def test_fused_difference_is_the_base_formula(n):
 
 @pytest.mark.parametrize(("n", "kd"), [(1, 0), (7, 6), (13, 5), (101, 31)])
 def test_band_cholesky_solves_like_a_dense_solver(n, kd):
-    from tasks.surfaces.spline_basis import solve_band_cholesky
+    from furnace_wall.tasks.surfaces.spline_basis import solve_band_cholesky
 
     rng = np.random.default_rng(n)
     ab = np.zeros((kd + 1, n))
@@ -416,8 +416,8 @@ def test_band_cholesky_solves_like_a_dense_solver(n, kd):
 def test_cells_in_power_form_evaluate_like_the_basis(n_theta, n_z):
     """``cell_coefficients`` + the surfaces' kernels against ``evaluate_spline`` (basis functions
     and control points): values and both derivatives, any angle, heights past both ends."""
-    from tasks.surfaces.bspline import BSplineRegion
-    from tasks.surfaces.spline_basis import cell_coefficients
+    from furnace_wall.tasks.surfaces.bspline import BSplineRegion
+    from furnace_wall.tasks.surfaces.spline_basis import cell_coefficients
 
     grid = SplineGrid(n_theta, n_z, 1.0, 4.0)
     rng = np.random.default_rng(n_theta)

@@ -1,4 +1,4 @@
-"""Tests of tasks.circles: per-plane RANSAC circle fits of section points."""
+"""Tests of furnace_wall.tasks.circles: per-plane RANSAC circle fits of section points."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from tasks import circles
-from tasks.circles import CircleFits, fit_circles
+from furnace_wall.tasks import circles
+from furnace_wall.tasks.circles import CircleFits, fit_circles
 
 _M64 = (1 << 64) - 1
 _GOLDEN = 0x9E3779B97F4A7C15
@@ -274,7 +274,7 @@ def test_sector_refinement_centres_a_strongly_distorted_section() -> None:
 
 
 def test_sector_of_a_direction_is_the_atan2_sector():
-    from tasks.circles import _SECTOR_TANS, _SECTORS, _sector_of
+    from furnace_wall.tasks.circles import _SECTOR_TANS, _SECTORS, _sector_of
 
     rng = np.random.default_rng(7)
     width = 2.0 * np.pi / _SECTORS

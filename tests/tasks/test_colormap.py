@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.colormap import N_LEVELS, colorize, lookup_table
+from furnace_wall.tasks.colormap import N_LEVELS, colorize, lookup_table
 
 
 def test_endpoints_and_zero():

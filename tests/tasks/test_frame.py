@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.frame import AxisFrame, polar_in_place
+from furnace_wall.tasks.frame import AxisFrame, polar_in_place
 
 TWO_PI = 2.0 * np.pi
 

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from tasks.profile import Segment, profile_radius, segment_index
-from tasks.surfaces.nominal import (
+from furnace_wall.tasks.profile import Segment, profile_radius, segment_index
+from furnace_wall.tasks.surfaces.nominal import (
     FittedSegment,
     NominalSurface,
     fit_segment,
     select_segment_points,
 )
-from tasks.surfaces.revolution import (
+from furnace_wall.tasks.surfaces.revolution import (
     evaluate_offset_profile,
     offset_revolution_radius,
     segment_table,
@@ -418,7 +418,7 @@ def test_fit_rejects_mismatched_arrays():
 @pytest.mark.parametrize("k", [0, 1, 3])
 def test_model_jacobians_match_central_differences(k):
     """The analytic Jacobians handed to LM against central differences of the residuals."""
-    from tasks.surfaces.nominal import _SectionModel, _TorusModel
+    from furnace_wall.tasks.surfaces.nominal import _SectionModel, _TorusModel
 
     rng = np.random.default_rng(12)
     seg = FURNACE[k]
@@ -440,7 +440,7 @@ def test_sincos_matches_libm_to_rounding():
     """The kernels' own sin/cos (fdlibm polynomials after a reduction by pi/2) against math."""
     from numba import njit
 
-    from tasks.surfaces.revolution import sincos
+    from furnace_wall.tasks.surfaces.revolution import sincos
 
     @njit
     def both(theta, s_out, c_out):

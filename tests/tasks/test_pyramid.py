@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tasks.pyramid import downsample2, pyramid_shapes, source_slices
+from furnace_wall.tasks.pyramid import downsample2, pyramid_shapes, source_slices
 
 
 def naive_downsample2(a: np.ndarray) -> np.ndarray:

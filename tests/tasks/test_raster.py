@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from tasks.frame import AxisFrame
-from tasks.raster import (
+from furnace_wall.tasks.frame import AxisFrame
+from furnace_wall.tasks.raster import (
     STRIP,
     MapGrid,
     band_order,

@@ -9,10 +9,10 @@ import pickle
 import numpy as np
 import pytest
 
-from tasks.profile import Segment, profile_radius
-from tasks.surfaces import surface_class
-from tasks.surfaces.bspline import BSplineSurface
-from tasks.surfaces.robust import (
+from furnace_wall.tasks.profile import Segment, profile_radius
+from furnace_wall.tasks.surfaces import surface_class
+from furnace_wall.tasks.surfaces.bspline import BSplineSurface
+from furnace_wall.tasks.surfaces.robust import (
     HIST_BINS,
     RobustFit,
     RobustSurface,
@@ -22,7 +22,7 @@ from tasks.surfaces.robust import (
     knot_grid,
     refine,
 )
-from tasks.surfaces.spline_basis import evaluate_profile_table, evaluate_spline
+from furnace_wall.tasks.surfaces.spline_basis import evaluate_profile_table, evaluate_spline
 from tests.tasks.walls import (
     PAPER,
     PAPER_R,
@@ -367,7 +367,7 @@ def test_nan_points_are_skipped():
 def test_fused_difference_is_the_base_formula(n):
     """``RobustSurface.difference`` (fused, in blocks of 256 points) against the interface's
     formula from ``evaluate``: the kinked profile plus a random correction, NaN inputs."""
-    from tasks.surfaces.spline_basis import SplineGrid
+    from furnace_wall.tasks.surfaces.spline_basis import SplineGrid
 
     rng = np.random.default_rng(n)
     grid = SplineGrid(10, 8, 0.0, 10.0)
@@ -384,7 +384,7 @@ def test_fused_difference_is_the_base_formula(n):
 def test_evaluate_is_the_profile_plus_the_spline():
     """The surface's kernel (cells in power form) against the profile table plus
     ``evaluate_spline`` (basis functions): values and derivatives, past both ends too."""
-    from tasks.surfaces.spline_basis import SplineGrid
+    from furnace_wall.tasks.surfaces.spline_basis import SplineGrid
 
     rng = np.random.default_rng(21)
     grid = SplineGrid(10, 8, 0.0, 10.0)

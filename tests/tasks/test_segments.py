@@ -1,13 +1,13 @@
-"""Tests of tasks.segments: R(z) profiles split into cylinders, cones and tori."""
+"""Tests of furnace_wall.tasks.segments: R(z) profiles split into cylinders, cones and tori."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from tasks import segments as seg
-from tasks.profile import Segment, profile_radius
-from tasks.segments import segment_profile
+from furnace_wall.tasks import segments as seg
+from furnace_wall.tasks.profile import Segment, profile_radius
+from furnace_wall.tasks.segments import segment_profile
 
 FURNACE_TYPES = ["cylinder", "cone", "cylinder", "torus"]
 

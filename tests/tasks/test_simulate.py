@@ -1,4 +1,4 @@
-"""Tests of the furnace simulator (tasks.simulate): the wall model, the ray caster, the presets."""
+"""Tests of the furnace simulator (furnace_wall.tasks.simulate): the wall model, the ray caster, the presets."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numba
 import numpy as np
 import pytest
 
-from tasks.frame import AxisFrame
-from tasks.profile import profile_radius, segments_from_dicts
-from tasks.simulate import (
+from furnace_wall.tasks.frame import AxisFrame
+from furnace_wall.tasks.profile import profile_radius, segments_from_dicts
+from furnace_wall.tasks.simulate import (
     CORE_FRACTION,
     HIT_NAMES,
     PRESETS,
@@ -26,7 +26,7 @@ from tasks.simulate import (
     wall_radius,
     wall_radius_jit,
 )
-from tasks.simulate.wall import _distorted_walls
+from furnace_wall.tasks.simulate.wall import _distorted_walls
 
 FURNACE_POINTS = 200_000
 MISS_KIND, WALL, FLOOR, PIPE, PLATFORM = (

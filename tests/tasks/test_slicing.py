@@ -1,4 +1,4 @@
-"""Tests of tasks.slicing: the naive reference, tile splits, and geometry with known truth."""
+"""Tests of furnace_wall.tasks.slicing: the naive reference, tile splits, and geometry with known truth."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numba
 import numpy as np
 import pytest
 
-from tasks.slicing import Sections, slice_grid, sort_by_plane, sort_offsets_by_plane, tile_block_range
+from furnace_wall.tasks.slicing import Sections, slice_grid, sort_by_plane, sort_offsets_by_plane, tile_block_range
 
 try:  # run as `python -m pytest` from the repository root, or with tests/ as packages
     from tests.tasks.naive import slice_grid_naive
@@ -479,7 +479,7 @@ def test_validation() -> None:
 
 def test_one_pass_outputs_grow_past_their_first_size() -> None:
     """The one-pass kernel started with room for one row gives the two-pass result."""
-    from tasks.slicing import _slice_sequential
+    from furnace_wall.tasks.slicing import _slice_sequential
 
     xyz = _wall_grid(np.random.default_rng(9), cols=30, rows=21)
     ref = slice_grid_naive(xyz, H, 4.0)

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from tasks.profile import Segment
-from tasks.simulate.presets import paper_model
-from tasks.simulate.wall import deterioration_radius, patch_masks
-from tasks.surfaces import surface_class
-from tasks.surfaces.nominal import FittedSegment, NominalSurface
-from tasks.surfaces.strips import StripSurface, blend_weights, strip_centers, strip_members
+from furnace_wall.tasks.profile import Segment
+from furnace_wall.tasks.simulate.presets import paper_model
+from furnace_wall.tasks.simulate.wall import deterioration_radius, patch_masks
+from furnace_wall.tasks.surfaces import surface_class
+from furnace_wall.tasks.surfaces.nominal import FittedSegment, NominalSurface
+from furnace_wall.tasks.surfaces.strips import StripSurface, blend_weights, strip_centers, strip_members
 
 TWO_PI = 2.0 * np.pi
 

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tasks.textparse import (
+from furnace_wall.tasks.textparse import (
     TextParseError,
     find_byte,
     format_line_bytes,

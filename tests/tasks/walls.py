@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.profile import Segment
+from furnace_wall.tasks.profile import Segment
 
 TWO_PI = 2.0 * np.pi
 PAPER_R = 10.0 / TWO_PI
@@ -66,7 +66,7 @@ def fused_against_base_difference(surface, theta, z, r, atol):  # noqa: ANN001
     """A surface's fused ``difference`` against the interface's formula from ``evaluate``
     (``ReferenceSurface.difference``): the same NaNs and the same values; returns the fused
     result. Broadcasting keeps the shape."""
-    from tasks.surfaces.base import ReferenceSurface
+    from furnace_wall.tasks.surfaces.base import ReferenceSurface
 
     got = surface.difference(theta, z, r)
     want = ReferenceSurface.difference(surface, theta, z, r)

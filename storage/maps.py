@@ -5,6 +5,12 @@ not observed, dims ``("z", "theta")``, row 0 the lowest z) and the 1-D coordinat
 (metres along the axis, pixel centres) and ``theta`` (radians, pixel centres), so
 ``xarray.open_zarr(store, group="maps/<method>/<l>")`` works as it is. Level l + 1 halves level l
 (rounding up) until both sizes fit one 256 x 256 tile.
+
+Every chunk of ``difference`` is written, all-NaN ones included, and the map's ``furnace_map``
+attribute says so (``every_chunk_written``): a chunk missing from a complete map is then lost
+data, which readers (the tile server, ``furnace_wall.storage.map_chunks``) report as an error
+instead of reading Zarr's fill value as "not observed". An all-NaN 512 x 512 chunk costs 4,336
+bytes (0.4 % of its raw MiB) and a file; none of the demo furnace's 50 map chunks is all NaN.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
 from furnace_wall.storage.errors import StoreError
-from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.storage.store import DENSE, FurnaceStore
 
 MAP_CHUNK = 512
 TILE = 256
@@ -30,6 +36,9 @@ TILE = 256
 #: map (49 % finite), one codec thread: 0.675 of the raw size against 0.790, decoded at 2.09
 #: against 1.28 GB/s, encoded at 0.43 against 0.49; a 258 MB band written in 0.93 against 0.92 s
 MAP_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.noshuffle),)
+
+#: ``furnace_map`` attribute of a map whose writer stores every chunk (see the module docstring)
+EVERY_CHUNK_WRITTEN = "every_chunk_written"
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,6 +121,7 @@ def create_map(
             "z_min_m": levels[0].z_min_m,
             "chunk": chunk,
             "tile": TILE,
+            EVERY_CHUNK_WRITTEN: True,
             **(attrs or {}),
         },
     })
@@ -141,8 +151,9 @@ def difference_array(store: FurnaceStore, method: str, level: int) -> zarr.Array
 
 def write_block(store: FurnaceStore, method: str, level: int, row0: int, col0: int,
                 block: np.ndarray) -> None:
-    """Write a chunk-aligned block of a level (whole chunks, or up to the map's edge)."""
-    arr = difference_array(store, method, level)
+    """Write a chunk-aligned block of a level (whole chunks, or up to the map's edge), all-NaN
+    chunks included (``EVERY_CHUNK_WRITTEN``)."""
+    arr = difference_array(store, method, level).with_config(DENSE)
     # no copy of a float32 block (a band's level 0 is 14-34 MB: its copy was a fifth of a band
     # task)
     arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = np.asarray(block,

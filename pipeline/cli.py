@@ -337,12 +337,18 @@ def serve(
     host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
     port: Annotated[int, typer.Option("--port", min=1, max=65535)] = 8000,
     tokens: Annotated[str | None, typer.Option("--tokens", help="TOML file: [tokens] token = [furnace ids].")] = None,
+    cors_origin: Annotated[list[str] | None, typer.Option(
+        "--cors-origin", help="Let pages of this origin (scheme://host[:port], or *) read the "
+        "API from a browser; repeatable. Default: no CORS headers.")] = None,
 ) -> None:
     """Stream the maps: tile server and browser viewer (http://HOST:PORT/)."""
-    from furnace_wall.pipeline.server.app import serve as run_server
+    from furnace_wall.pipeline.server.app import ServerConfig, create_app, run_app
 
+    config = ServerConfig(cors_origins=tuple(cors_origin or ()))
+    # the stores and the tokens file are read before anything is said to listen
+    server = create_app(stores, tokens, config=config)
     err_console.print(f"serving {len(stores)} store(s) on http://{host}:{port}/")
-    run_server(stores, host, port, tokens)
+    run_app(server, host, port, config=config)
 
 
 @app.command()

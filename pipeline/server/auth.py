@@ -68,25 +68,37 @@ class TokenTable:
                     raise JobError(f"{where}: {key[:15]}...: not a SHA-256 hex digest")
             else:
                 digest = _digest(key)
-            if isinstance(ids, str) or not all(isinstance(i, str) for i in ids):
+            # a list, not any iterable: a TOML table or string would iterate as ids
+            if not isinstance(ids, list | tuple | frozenset | set) or not all(
+                    isinstance(i, str) for i in ids):
                 raise JobError(f"{where}: the grant of a token must be a list of furnace ids")
             grants[digest] = grants.get(digest, frozenset()) | frozenset(ids)
         return cls(grants)
 
     @classmethod
     def load(cls, path: str | Path) -> TokenTable:
-        """Read a tokens file (TOML, see the module docstring).
+        """Read a tokens file (TOML, UTF-8, a leading byte-order mark allowed; see the module
+        docstring).
 
         Raises
         ------
         JobError
-            When the file cannot be read or is not a valid tokens file (names the file).
+            When the file cannot be read or is not a valid tokens file (names the file, and the
+            line for TOML errors).
         """
         try:
             with open(path, "rb") as f:
-                data = tomllib.load(f)
+                raw = f.read()
         except OSError as exc:
-            raise JobError(f"{path}: cannot read the tokens file: {exc.strerror}") from exc
+            raise JobError(f"{path}: cannot read the tokens file: "
+                           f"{exc.strerror or type(exc).__name__}") from exc
+        try:
+            text = raw.decode("utf-8").removeprefix("\ufeff")
+        except UnicodeDecodeError as exc:
+            line = raw[:exc.start].count(b"\n") + 1
+            raise JobError(f"{path}:{line}: not UTF-8 text (byte {exc.start})") from exc
+        try:
+            data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise JobError(f"{path}: not TOML: {exc}") from exc
         tokens = data.get("tokens")

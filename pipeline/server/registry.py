@@ -6,17 +6,29 @@ character outside ``[A-Za-z0-9._-]`` replaced by ``-``; a repeated id gets ``-2`
 the order given. Requests name furnaces and methods only by these ids, looked up in dictionaries:
 no request text ever becomes a path.
 
-Each furnace's content version is the root attribute ``content_version`` (set by the pipeline
-when a run finishes), or else a hash of the root attributes and the maps' metadata. A furnace
-re-reads its root attributes at most every ``refresh_s`` seconds when asked for; a new version
-re-reads its maps, and since cache keys and ETags carry the version, nothing stale is served.
+Each furnace's content version is the root attribute ``content_version`` (a run id the
+pipeline writes when a run finishes), or else a hash of the root attributes and the maps'
+metadata: it names the run whose maps are served, and ETags carry it. A map is served once its
+store records the ``raster`` stage complete (so a run in progress, a ``--force`` rerun say, is
+never served half-written).
+
+A furnace re-reads its root attributes at most every ``refresh_s`` seconds when asked for (at
+once after a chunk read failed):
+
+- a new version re-reads its maps;
+- a store that is gone makes the furnace unavailable (the API answers 404 for it), and a store
+  that cannot be read makes it unavailable too (503), until a later check reads it again;
+- every (re)load gets a new ``load_id`` in the chunk cache's keys, so a store that comes back
+  (restored, or replaced by another run) never gets a chunk cached from before.
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import logging
+import math
 import posixpath
 import re
 import threading
@@ -29,8 +41,10 @@ import numpy as np
 
 from furnace_wall.pipeline.server.tiles import MapArray, TileGrid
 from furnace_wall.storage.errors import StoreError
-from furnace_wall.storage.maps import difference_array, map_info, map_levels
-from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.storage.map_chunks import LevelChunks
+from furnace_wall.storage.maps import map_info, map_levels
+from furnace_wall.storage.metadata_check import broken_metadata
+from furnace_wall.storage.store import FurnaceStore, store_exists
 from furnace_wall.tasks.profile import profile_radius, segments_from_dicts
 
 log = logging.getLogger(__name__)
@@ -38,6 +52,11 @@ log = logging.getLogger(__name__)
 __all__ = ["Furnace", "FurnaceRegistry", "MapSource", "furnace_ids"]
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+#: the stage after which a store's maps are complete (``furnace_wall.pipeline.job.STAGES``)
+MAPS_STAGE = "raster"
+
+_LOADS = itertools.count(1)
 
 
 def _base_id(url: str) -> str:
@@ -75,9 +94,10 @@ class MapSource:
     arrays: tuple[MapArray, ...] = field(repr=False)  # per level, level 0 first
     regions: tuple[dict[str, Any], ...] = field(repr=False)
     attrs: dict[str, Any] = field(repr=False)
+    load_id: int = 0  # which load of the store this is (cache keys only, never ETags)
 
-    def cache_key(self, level: int) -> tuple[str, str, str, int]:
-        return (self.furnace_id, self.method, self.version, level)
+    def cache_key(self, level: int) -> tuple[str, str, str, int, int]:
+        return (self.furnace_id, self.method, self.version, self.load_id, level)
 
     def describe(self) -> dict[str, Any]:
         """The map's geometry and tile grid, as the API and the viewer see them."""
@@ -107,6 +127,11 @@ class MapSource:
         }
 
 
+def served_methods(store: FurnaceStore) -> list[str]:
+    """The methods whose maps are complete (none while the maps stage has not finished)."""
+    return store.methods() if store.is_complete(MAPS_STAGE) else []
+
+
 def _content_version(store: FurnaceStore, methods: Sequence[str]) -> str:
     attrs = store.attrs
     version = attrs.get("content_version")
@@ -117,6 +142,17 @@ def _content_version(store: FurnaceStore, methods: Sequence[str]) -> str:
         h.update(json.dumps(dict(store.root[f"maps/{method}"].attrs), sort_keys=True,
                             default=str).encode())
     return "h-" + h.hexdigest()[:24]
+
+
+def _unreadable(url: str, exc: BaseException) -> StoreError:
+    """A ``StoreError`` for a store whose metadata failed to load, naming the broken file when
+    one is (Zarr reports a cut inner ``zarr.json`` as a bare JSON error)."""
+    found = broken_metadata(url)
+    if found is not None:
+        return StoreError(f"{found[0]}: {found[1]}")
+    if isinstance(exc, StoreError):
+        return exc
+    return StoreError(f"{url}: cannot read the store: {type(exc).__name__}: {exc}")
 
 
 def _mean_radius(segments: Any) -> float | None:
@@ -136,8 +172,20 @@ class _Snapshot:
     frame: dict[str, Any]
 
 
+#: why a furnace is not served: its store is gone (404), or cannot be read (503)
+GONE = "gone"
+UNREADABLE = "unreadable"
+
+
 class Furnace:
-    """One served store: its id, read-only handle and current maps (refreshed when it changes)."""
+    """One served store: its id, read-only handle and current maps (refreshed when it changes).
+
+    Raises
+    ------
+    StoreError
+        At construction, when the store is missing or its metadata cannot be read (naming the
+        file).
+    """
 
     def __init__(self, furnace_id: str, url: str, *, refresh_s: float = 10.0) -> None:
         self.id = furnace_id
@@ -145,20 +193,30 @@ class Furnace:
         self.refresh_s = float(refresh_s)
         self._lock = threading.Lock()
         self._checked = time.monotonic()
-        self._snap = self._load(FurnaceStore.open(self.url, mode="r"))
+        self._problem: str | None = None
+        self._snap: _Snapshot | None = self._open_and_load()
+
+    def _open_and_load(self) -> _Snapshot:
+        try:
+            return self._load(FurnaceStore.open(self.url, mode="r"))
+        except Exception as exc:
+            if not store_exists(self.url):
+                raise StoreError(f"{self.url}: no furnace store there") from exc
+            raise _unreadable(self.url, exc) from exc
 
     def _load(self, store: FurnaceStore) -> _Snapshot:
         if store.writable:  # pragma: no cover - FurnaceStore.open(mode="r") guarantees it
             raise StoreError(f"{self.url}: the tile server opens stores read-only")
-        methods = store.methods()
+        methods = served_methods(store)
         version = _content_version(store, methods)
+        load_id = next(_LOADS)
         maps: dict[str, MapSource] = {}
         for method in methods:
             try:
                 grid = TileGrid.from_levels(map_levels(store, method))
             except ValueError as exc:
                 raise StoreError(f"{self.url}: maps/{method}: {exc}") from exc
-            arrays = tuple(difference_array(store, method, m.level) for m in grid.levels)
+            arrays = tuple(LevelChunks(store, method, m.level) for m in grid.levels)
             for m, a in zip(grid.levels, arrays, strict=True):
                 if tuple(a.shape) != (m.n_z, m.n_theta):
                     raise StoreError(f"{self.url}: maps/{method}/{m.level}: shape {a.shape} "
@@ -167,7 +225,7 @@ class Furnace:
             if f"regions/{method}" in store.root:
                 regions = list(store.root[f"regions/{method}"].attrs.get("regions", []))
             maps[method] = MapSource(self.id, method, version, grid, arrays, tuple(regions),
-                                     map_info(store, method))
+                                     map_info(store, method), load_id)
         attrs = store.attrs
         frame = {
             "axis": attrs.get("axis"),
@@ -184,21 +242,49 @@ class Furnace:
             if now - self._checked < self.refresh_s:
                 return
             self._checked = now
-            try:
-                store = FurnaceStore.open(self.url, mode="r")
-                if _content_version(store, store.methods()) != self._snap.version:
-                    self._snap = self._load(store)
-                    log.info("furnace %s: new content version %s", self.id, self._snap.version)
-            except Exception:  # keep serving the version we have; say why once per check
-                log.warning("furnace %s: cannot re-read %s", self.id, self.url, exc_info=True)
+            self._refresh()
 
-    def snapshot(self) -> _Snapshot:
-        """The current version, maps and frame (re-read when due and changed)."""
+    def _refresh(self) -> None:
+        if not store_exists(self.url):
+            if self._problem != GONE:
+                log.error("furnace %s: the store %s is gone; answering 404 until it is back",
+                          self.id, self.url)
+            self._snap, self._problem = None, GONE
+            return
+        try:
+            store = FurnaceStore.open(self.url, mode="r")
+            version = _content_version(store, served_methods(store))
+            if self._snap is None or version != self._snap.version:
+                self._snap = self._load(store)
+                log.info("furnace %s: serving content version %s", self.id, version)
+            self._problem = None
+        except Exception as exc:  # a store being replaced, or damaged: not served meanwhile
+            if self._problem != UNREADABLE:
+                log.error("furnace %s: cannot read %s (%s); answering 503 until it can be read",
+                          self.id, self.url, _unreadable(self.url, exc))
+            self._snap, self._problem = None, UNREADABLE
+
+    def recheck(self) -> None:
+        """Re-read the store at the next request (after a chunk of it could not be read)."""
+        self._checked = -math.inf
+
+    def snapshot(self) -> _Snapshot | None:
+        """The current version, maps and frame (re-read when due and changed), or None while
+        the store is gone or unreadable (``problem`` says which)."""
         self._refresh_if_due()
         return self._snap
 
-    def describe(self) -> dict[str, Any]:
-        snap = self.snapshot()
+    @property
+    def problem(self) -> str | None:
+        """``GONE``, ``UNREADABLE`` or None (served)."""
+        return self._problem
+
+    @property
+    def available(self) -> bool:
+        """Whether the furnace is served, as of its last check (no I/O)."""
+        return self._snap is not None
+
+    def describe(self, snap: _Snapshot) -> dict[str, Any]:
         return {
             "id": self.id,
             "content_version": snap.version,
@@ -231,6 +317,10 @@ class FurnaceRegistry:
     def get(self, furnace_id: str) -> Furnace | None:
         """The furnace with this id, or None (ids are dictionary keys, never paths)."""
         return self._furnaces.get(furnace_id)
+
+    def available(self) -> int:
+        """How many furnaces are served, as of their last checks (no I/O)."""
+        return sum(1 for f in self._furnaces.values() if f.available)
 
     def __len__(self) -> int:
         return len(self._furnaces)

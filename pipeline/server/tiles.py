@@ -58,6 +58,8 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 log = logging.getLogger(__name__)
 
+TWO_PI = 2.0 * math.pi
+
 __all__ = [
     "ChunkCache",
     "MapArray",
@@ -68,6 +70,7 @@ __all__ = [
     "read_window",
     "render_tile",
     "sample_value",
+    "wrap_angle",
 ]
 
 
@@ -268,10 +271,13 @@ def read_window(array: MapArray, cache: ChunkCache | None, key: Hashable, rows: 
     Parameters
     ----------
     array : MapArray
-        The level's ``difference`` array (float32 metres).
+        The level's ``difference`` array (float32 metres). When it has a
+        ``read_chunk(chunk_row, chunk_col)`` method (``furnace_wall.storage.map_chunks.LevelChunks``),
+        chunks are read through it, so a chunk that cannot be read raises instead of reading
+        as NaN; else by slicing.
     cache : ChunkCache or None
         Where decoded chunks are kept; None reads straight from the array (only the chunks the
-        window touches, whole).
+        window touches, whole). A chunk that fails to load is not kept.
     key : hashable
         Names the array in the cache (must change when the array's content does).
     rows, cols : (int, int)
@@ -281,22 +287,30 @@ def read_window(array: MapArray, cache: ChunkCache | None, key: Hashable, rows: 
     -------
     ndarray
         ``(r1 - r0, c1 - c0)`` float32, a fresh array the caller may modify.
+
+    Raises
+    ------
+    MapChunkError
+        From ``read_chunk``, for a chunk that should exist and cannot be read.
     """
     r0, r1 = rows
     c0, c1 = cols
     ch, cw = int(array.chunks[0]), int(array.chunks[1])
     n_rows, n_cols = int(array.shape[0]), int(array.shape[1])
     out = np.empty((r1 - r0, c1 - c0), dtype=np.float32)
-    if cache is None:
+    read_chunk = getattr(array, "read_chunk", None)
+    if cache is None and read_chunk is None:
         out[...] = array[r0:r1, c0:c1]
         return out
     for cr in range(r0 // ch, (r1 - 1) // ch + 1):
         for cc in range(c0 // cw, (c1 - 1) // cw + 1):
             def load(cr: int = cr, cc: int = cc) -> np.ndarray:
+                if read_chunk is not None:
+                    return np.asarray(read_chunk(cr, cc), dtype=np.float32)
                 return np.asarray(array[cr * ch:min((cr + 1) * ch, n_rows),
                                         cc * cw:min((cc + 1) * cw, n_cols)], dtype=np.float32)
 
-            chunk = cache.get((key, cr, cc), load)
+            chunk = load() if cache is None else cache.get((key, cr, cc), load)
             a0, a1 = max(r0, cr * ch), min(r1, (cr + 1) * ch)
             b0, b1 = max(c0, cc * cw), min(c1, (cc + 1) * cw)
             out[a0 - r0:a1 - r0, b0 - c0:b1 - c0] = chunk[a0 - cr * ch:a1 - cr * ch,
@@ -366,6 +380,21 @@ class ValueSample:
     difference_m: float | None  # None = not observed (NaN)
 
 
+def wrap_angle(theta_rad: float) -> float:
+    """``theta_rad`` wrapped to [0, 2 pi), radians, for any finite float (float32 or float64).
+
+    ``math.fmod`` is exact, so the only rounding is the final ``+ 2 pi`` of a negative
+    remainder: a remainder above ``-ulp(2 pi) / 2`` (``-1e-16``, say) rounds to 2 pi itself, which
+    is the angle 0 and is returned as 0.0, so a tiny negative angle lands in the same column as 0.
+    """
+    theta = math.fmod(float(theta_rad), TWO_PI)
+    if theta < 0.0:
+        theta += TWO_PI
+    if theta >= TWO_PI or theta == 0.0:  # 2 pi after rounding, or -0.0
+        return 0.0
+    return theta
+
+
 def sample_value(grid: TileGrid, array0: MapArray, theta_rad: float, z_m: float, *,
                  cache: ChunkCache | None = None, key: Hashable = None) -> ValueSample | None:
     """The level-0 difference at ``(theta_rad, z_m)``, or None outside the map.
@@ -377,17 +406,33 @@ def sample_value(grid: TileGrid, array0: MapArray, theta_rad: float, z_m: float,
     array0 : MapArray
         Level 0's difference array.
     theta_rad : float
-        Angle, radians, any value (wrapped to [0, 2 pi)).
+        Angle, radians, any finite value (wrapped to [0, 2 pi) by ``wrap_angle``).
     z_m : float
-        Height along the axis, metres.
+        Height along the axis, metres, any finite value.
+
+    Raises
+    ------
+    ValueError
+        For a non-finite ``theta_rad`` or ``z_m``.
+    MapChunkError
+        From ``read_window``, when the pixel's chunk cannot be read.
     """
+    if not (math.isfinite(theta_rad) and math.isfinite(z_m)):
+        raise ValueError("theta and z must be finite numbers")
     base = grid.levels[0]
-    theta = math.fmod(theta_rad, 2 * math.pi)
-    if theta < 0:
-        theta += 2 * math.pi
-    col = math.floor(theta / base.pixel_theta_rad)
-    row = math.floor((z_m - base.z_min_m) / base.pixel_z_m)
-    if not (0 <= row < base.n_z and 0 <= col < base.n_theta):
+    theta = wrap_angle(theta_rad)
+    # the rasteriser's binning (furnace_wall.tasks.raster), so a probe lands on the pixel its
+    # points went to; compared as floats before any int(): a far z (1e308) gives inf, not an
+    # overflow
+    zr = (float(z_m) - base.z_min_m) * (1.0 / base.pixel_z_m)
+    if not 0.0 <= zr < base.n_z:
         return None
-    v = float(read_window(array0, cache, key, (row, row + 1), (col, col + 1))[0, 0])
-    return ValueSample(theta, float(z_m), row, col, v if math.isfinite(v) else None)
+    full_circle = abs(base.n_theta * base.pixel_theta_rad - TWO_PI) < 0.5 * base.pixel_theta_rad
+    t = theta * (base.n_theta / TWO_PI if full_circle else 1.0 / base.pixel_theta_rad)
+    if t >= base.n_theta:
+        if not full_circle:
+            return None
+        t -= base.n_theta  # an angle just under 2 pi whose column rounds up to n_theta
+    row, col = int(zr), int(t)
+    v_m = float(read_window(array0, cache, key, (row, row + 1), (col, col + 1))[0, 0])
+    return ValueSample(theta, float(z_m), row, col, v_m if math.isfinite(v_m) else None)

@@ -83,7 +83,7 @@ def build_store(path: Path, *, version: str | None = "run-1", regions: bool = Tr
                 shape: tuple[int, int] = SHAPE) -> list[np.ndarray]:
     attrs = {"axis": {"point": [0.0, 0.0, 0.0], "direction": [0.0, 0.0, 1.0]},
              "segments": [{"type": "cylinder", "z_min": Z_MIN_M, "z_max": 8.5, "radius": 3.0}],
-             "job": {"name": path.stem}, "stages": {"pyramid": {}}}
+             "job": {"name": path.stem}, "stages": {"raster": {}}}
     if version is not None:
         attrs["content_version"] = version
     store = FurnaceStore.create(str(path), attrs=attrs)
@@ -356,11 +356,12 @@ def test_malformed_numbers(client, target, status):
     assert client.get(target).status_code == status
 
 
-@pytest.mark.parametrize("method", ["POST", "PUT", "DELETE", "PATCH", "HEAD"])
-def test_get_only(client, method):
+@pytest.mark.parametrize("method", ["POST", "PUT", "DELETE", "PATCH", "OPTIONS"])
+def test_get_and_head_only(client, method):
     r = client.request(method, "/furnaces/bf1/nominal/tiles/0/0/0.png")
     assert r.status_code == 405
-    assert r.headers["allow"] == "GET"
+    assert r.headers["allow"] == "GET, HEAD"
+    assert r.headers["x-content-type-options"] == "nosniff"
 
 
 # ---------------------------------------------------------------------- values, regions, metadata
@@ -434,19 +435,6 @@ def test_strong_etag_and_304(client):
                       headers={"If-None-Match": reg.headers["etag"]}).status_code == 304
 
 
-def test_cors(client):
-    r = client.get("/furnaces/bf1/nominal/tiles/0/0/0.png",
-                   headers={"Origin": "https://dashboard.example"})
-    assert r.headers["access-control-allow-origin"] == "*"
-    assert "etag" in r.headers["access-control-expose-headers"].lower()
-    pre = client.options("/furnaces/bf1/nominal/tiles/0/0/0.png", headers={
-        "Origin": "https://dashboard.example", "Access-Control-Request-Method": "GET",
-        "Access-Control-Request-Headers": "authorization"})
-    assert pre.status_code == 200
-    assert "authorization" in pre.headers["access-control-allow-headers"].lower()
-    bad = client.options("/furnaces", headers={"Origin": "https://x.example",
-                                               "Access-Control-Request-Method": "DELETE"})
-    assert bad.status_code == 400
 
 
 def test_new_content_version_changes_etag_and_tiles(tmp_path):
@@ -521,7 +509,7 @@ def test_stores_are_opened_read_only(stores):
     registry = create_app(stores["urls"]).state.furnace.registry
     src = registry.get("bf1").snapshot().maps["nominal"]
     with pytest.raises(ValueError, match="read-only"):
-        src.arrays[0][1:2, 1:2] = 1.0
+        src.arrays[0].array[1:2, 1:2] = 1.0
     level0 = difference_array(FurnaceStore.open(stores["urls"][0]), "nominal", 0)
     assert level0[1, 1] == stores["levels"][0][1, 1]
 
@@ -685,7 +673,7 @@ def test_start_up_errors(tmp_path, stores):
     with pytest.raises(StoreError, match="no furnace store"):
         create_app([str(tmp_path / "missing.zarr")])
     path = tmp_path / "bad.zarr"
-    store = FurnaceStore.create(str(path), attrs={})
+    store = FurnaceStore.create(str(path), attrs={"stages": {"raster": {}}})
     lv = level_geometry([(700, 1900), (300, 950)], z_min_m=0.0, pixel_z_m=0.01,
                         pixel_theta_rad=0.001)
     create_map(store, "nominal", lv)

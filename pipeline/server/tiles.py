@@ -406,7 +406,8 @@ def sample_value(grid: TileGrid, array0: MapArray, theta_rad: float, z_m: float,
     array0 : MapArray
         Level 0's difference array.
     theta_rad : float
-        Angle, radians, any finite value (wrapped to [0, 2 pi) by ``wrap_angle``).
+        Angle, radians, any finite value (binned as the rasteriser bins a point;
+        ``ValueSample.theta_rad`` is it wrapped to [0, 2 pi) by ``wrap_angle``).
     z_m : float
         Height along the axis, metres, any finite value.
 
@@ -420,19 +421,26 @@ def sample_value(grid: TileGrid, array0: MapArray, theta_rad: float, z_m: float,
     if not (math.isfinite(theta_rad) and math.isfinite(z_m)):
         raise ValueError("theta and z must be finite numbers")
     base = grid.levels[0]
-    theta = wrap_angle(theta_rad)
-    # the rasteriser's binning (furnace_wall.tasks.raster), so a probe lands on the pixel its
-    # points went to; compared as floats before any int(): a far z (1e308) gives inf, not an
-    # overflow
+    # the rasteriser's binning (furnace_wall.tasks.raster: column space, wrapped there), so a
+    # probe lands on the pixel a point at the same (theta, z) went to; theta is first reduced
+    # by the exact fmod so a far angle (1e308) stays finite in column space; compared as
+    # floats before any int(), so a far z (1e308) is inf, not an OverflowError
     zr = (float(z_m) - base.z_min_m) * (1.0 / base.pixel_z_m)
     if not 0.0 <= zr < base.n_z:
         return None
-    full_circle = abs(base.n_theta * base.pixel_theta_rad - TWO_PI) < 0.5 * base.pixel_theta_rad
-    t = theta * (base.n_theta / TWO_PI if full_circle else 1.0 / base.pixel_theta_rad)
-    if t >= base.n_theta:
-        if not full_circle:
+    n = float(base.n_theta)
+    if abs(base.n_theta * base.pixel_theta_rad - TWO_PI) < 0.5 * base.pixel_theta_rad:
+        t = math.fmod(float(theta_rad), TWO_PI) * (base.n_theta / TWO_PI)
+        if not 0.0 <= t < n:
+            t -= n * math.floor(t / n)
+            if t >= n:  # a tiny negative t: t + n rounds to n, which is column 0
+                t -= n
+            t = max(t, 0.0)  # a negative subnormal t, whose t / n is -0.0: column 0 too
+    else:  # a map that does not go round (none the pipeline writes): no wrap past its edge
+        t = wrap_angle(theta_rad) / base.pixel_theta_rad
+        if t >= n:
             return None
-        t -= base.n_theta  # an angle just under 2 pi whose column rounds up to n_theta
     row, col = int(zr), int(t)
     v_m = float(read_window(array0, cache, key, (row, row + 1), (col, col + 1))[0, 0])
-    return ValueSample(theta, float(z_m), row, col, v_m if math.isfinite(v_m) else None)
+    return ValueSample(wrap_angle(theta_rad), float(z_m), row, col,
+                       v_m if math.isfinite(v_m) else None)

@@ -80,14 +80,18 @@ def write_pyramid(store: FurnaceStore, method: str, level0: np.ndarray) -> list[
 
 
 def build_store(path: Path, *, version: str | None = "run-1", regions: bool = True,
-                shape: tuple[int, int] = SHAPE) -> list[np.ndarray]:
+                shape: tuple[int, int] = SHAPE, sign: float = 1.0, overwrite: bool = False,
+                maps_complete: bool = True) -> list[np.ndarray]:
+    """A furnace store with ``nominal`` (``sign`` times the test field) and ``robust`` maps;
+    ``overwrite`` replaces a store as ``--force`` does, ``maps_complete=False`` leaves the
+    raster stage unrecorded (a run in progress)."""
     attrs = {"axis": {"point": [0.0, 0.0, 0.0], "direction": [0.0, 0.0, 1.0]},
              "segments": [{"type": "cylinder", "z_min": Z_MIN_M, "z_max": 8.5, "radius": 3.0}],
-             "job": {"name": path.stem}, "stages": {"raster": {}}}
+             "job": {"name": path.stem}, "stages": {"raster": {}} if maps_complete else {}}
     if version is not None:
         attrs["content_version"] = version
-    store = FurnaceStore.create(str(path), attrs=attrs)
-    field = difference_field(shape)
+    store = FurnaceStore.create(str(path), attrs=attrs, overwrite=overwrite)
+    field = sign * difference_field(shape)
     levels = write_pyramid(store, "nominal", field)
     write_pyramid(store, "robust", -field)
     if regions:

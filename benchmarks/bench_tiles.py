@@ -52,7 +52,8 @@ def build_store(path: Path, rows: int, cols: int, seed: int = 0) -> None:
     store = FurnaceStore.create(str(path), attrs={
         "axis": {"point": [0, 0, 0], "direction": [0, 0, 1]},
         "segments": [{"type": "cylinder", "z_min": 0.0, "z_max": rows * 0.005, "radius": 6.0}],
-        "job": {"name": "bench"}, "content_version": "bench-1"})
+        "job": {"name": "bench"}, "content_version": "bench-1",
+        "stages": {"raster": {}}})  # the server serves maps of a finished raster stage only
     r = np.arange(rows, dtype=np.float32)[:, None]
     c = np.arange(cols, dtype=np.float32)[None, :]
     d = 0.004 * np.sin(r / 700.0) * np.cos(c / 900.0)

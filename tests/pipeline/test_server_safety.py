@@ -447,7 +447,7 @@ def _serve_cli(monkeypatch, capsys, *args: str) -> tuple[int, str]:
     import furnace_wall.pipeline.server.app as server_app
     from furnace_wall.pipeline import cli
 
-    monkeypatch.setattr(server_app, "run_app", lambda *a, **k: None)
+    monkeypatch.setattr(server_app, "run_app", lambda *a, **k: None, raising=False)
     monkeypatch.setattr(sys, "argv", ["furnace", "serve", *args])
     try:
         cli.main()

@@ -146,6 +146,27 @@ def test_a_store_deleted_then_restored_is_404_then_served_afresh(tmp_path):
         assert c.get("/healthz").json()["furnaces"] == 2
 
 
+def test_a_store_that_cannot_be_read_is_503_until_it_can(tmp_path, caplog):
+    path = tmp_path / "bf1.zarr"
+    build_store(path, regions=False)
+    meta = path / "zarr.json"
+    good = meta.read_bytes()
+    app = create_app([str(path)], config=ServerConfig(refresh_s=0.2))
+    caplog.set_level(logging.ERROR)
+    with running(app) as url, httpx.Client(base_url=url, timeout=30) as c:
+        assert c.get("/furnaces/bf1/nominal/tiles/0/0/0.png").status_code == 200
+        meta.write_bytes(good[: len(good) // 2])
+        assert wait_until(lambda: c.get("/furnaces/bf1").status_code == 503)
+        r = c.get("/furnaces/bf1/nominal/tiles/0/0/0.png")
+        assert r.status_code == 503
+        assert int(r.headers["retry-after"]) >= 1
+        assert c.get("/healthz").json() == {"status": "ok", "furnaces": 0}
+        meta.write_bytes(good)
+        assert wait_until(lambda: c.get("/furnaces/bf1/nominal/tiles/0/0/0.png").status_code
+                          == 200)
+    assert any(f"{meta}: not JSON" in rec.getMessage() for rec in caplog.records)
+
+
 def test_a_forced_rerun_is_not_served_half_written_and_gets_new_etags(tmp_path):
     path = tmp_path / "bf1.zarr"
     levels = build_store(path, version="run-1")

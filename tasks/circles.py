@@ -23,7 +23,10 @@ section (paper section 2.1):
    circle gives one point at the median radius and mean angle of its wall points (the outermost
    radial bin, one band wide, holding at least 30 % of the fullest bin's points, with a bin
    either side: the wall is the outermost dense surface, inner structures lie inside, junk
-   beyond it is sparse); an algebraic circle through the sector points (sectors more than 3 MADs
+   beyond it is sparse); a sector whose wall bin holds fewer than a quarter of the median
+   sector's points is dropped (a few junk points where the wall was not seen, as beyond a
+   partial arc, are no wall: one such sector with a lump moved a 200 degree arc's centre by
+   decimetres); an algebraic circle through the sector points (sectors more than 3 MADs
    off dropped once) is the mean circle of the whole section, whose centre a symmetric
    distortion does not move. Inner structures, narrow in angle, move a sector median at most.
    Repeated up to ``_SECTOR_ROUNDS`` times until the circle moves by < 10 um (the sectors are
@@ -446,6 +449,8 @@ def _fit_plane(x, y, sx, sy, ix, iy, gx, gy, gr, plane_id, seed, band, iteration
 
 _SECTORS = 36
 _SECTOR_ROUNDS = 6
+#: a sector holding fewer wall points than this fraction of the median sector's is dropped
+_SPARSE_SECTOR = 0.25
 #: points of a plane the sector refinement uses at most (every k-th): ~110 a sector for its
 #: median. On the 20 M point furnace (457 planes) 4096 instead of 8192 moved the plane centres
 #: 0.24 mm at the 95th percentile, left their distance to the true axis as it was (RMS 6.11 ->
@@ -525,6 +530,7 @@ def _sector_refine(x, y, cx, cy, r, window, outer, scratch):  # pragma: no cover
             fill[k] = q + 1
     px = np.empty(_SECTORS)
     py = np.empty(_SECTORS)
+    wall_points = np.empty(_SECTORS)
     m = 0
     for k in range(_SECTORS):
         a, b = starts[k], starts[k + 1]
@@ -567,7 +573,19 @@ def _sector_refine(x, y, cx, cy, r, window, outer, scratch):  # pragma: no cover
         phi = np.arctan2(sa, ca)
         px[m] = cx + rm * np.cos(phi)
         py[m] = cy + rm * np.sin(phi)
+        wall_points[m] = nk
         m += 1
+    # a sector whose wall bin holds a few points (junk where the wall was not seen) is no
+    # wall: it must hold a quarter of the typical sector's points
+    if m > 0:
+        least = _SPARSE_SECTOR * np.median(wall_points[:m])
+        dense = 0
+        for k in range(m):
+            if wall_points[k] >= least:
+                px[dense] = px[k]
+                py[dense] = py[k]
+                dense += 1
+        m = dense
     if m < 8:
         return cx, cy, r
     ncx, ncy, nr, ok = _kasa(px[:m], py[:m])

@@ -235,6 +235,8 @@ def pixel_from_spacing(
 def _wrap_col(t, n_theta):  # pragma: no cover - compiled
     """A column coordinate outside [0, n_theta) wrapped into it (NaN stays NaN)."""
     t = t - n_theta * np.floor(t / n_theta)
+    if t < 0.0:  # a subnormal negative t: t / n_theta underflowed to -0.0
+        t += n_theta
     if t >= n_theta:  # rounding of a tiny negative t
         t -= n_theta
     return t

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from distributed.diagnostics.plugin import SchedulerPlugin
 
 from furnace_wall.pipeline.config import load_job
 from furnace_wall.pipeline.job import run_job
@@ -145,6 +146,18 @@ def test_full_job_through_s3(tmp_path):
         server.stop()
 
 
+def _group_gone(pgid: int, timeout_s: float) -> bool:
+    """True once no process of group ``pgid`` is left (orphans are reaped by init)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
 @pytest.mark.parametrize("stage", ["ingest", "sections", "raster"])
 def test_killed_job_resumes_to_the_same_map(paper_job, clean_map, tmp_path, stage):
     store = tmp_path / "killed.zarr"
@@ -163,10 +176,16 @@ def test_killed_job_resumes_to_the_same_map(paper_job, clean_map, tmp_path, stag
         time.sleep(0.01)
     proc.wait(timeout=60)
     assert killed, f"the job ended before its {stage} stage could be interrupted"
+    # the job died of the signal (not of its own end), with none of its processes left
+    assert proc.returncode == -signal.SIGKILL
+    assert _group_gone(proc.pid, timeout_s=30.0)
     stages = FurnaceStore.open(str(store)).stages()
     assert stage not in stages, "killed after the stage finished: not a mid-stage kill"
+    done_at_kill = {p.name for p in ledger.iterdir() if p.suffix == ".json"}
+    assert len(done_at_kill) >= 2
     res = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
+    assert stage in FurnaceStore.open(str(store)).stages()  # the rerun finished the stage
     if stage != "ingest":
         assert "resumed" in res.stdout  # the finished stages were not run again
     assert_same_map(the_map(str(store)), clean_map)
@@ -174,28 +193,80 @@ def test_killed_job_resumes_to_the_same_map(paper_job, clean_map, tmp_path, stag
     assert not (store / "_staging").exists()
 
 
-def test_killed_worker_does_not_change_the_map(paper_job, clean_map, tmp_path):
+class StageWatch(SchedulerPlugin):
+    """Counts, on the scheduler, the starts of a stage's tasks (keys beginning with one of
+    ``prefixes``) and, for every worker removed, how many of them were still to run."""
+
+    name = "stage-watch"
+
+    def __init__(self, prefixes: tuple[str, ...]) -> None:
+        self.prefixes = prefixes
+        self.starts: dict[str, int] = {}
+        self.removed: list[tuple[str, int]] = []
+
+    def _ours(self, key: object) -> bool:
+        return isinstance(key, str) and key.startswith(self.prefixes)
+
+    def transition(self, key, start, finish, *args, stimulus_id=None, **kwargs) -> None:  # noqa: ANN001
+        if finish == "processing" and self._ours(key):
+            self.starts[key] = self.starts.get(key, 0) + 1
+
+    def remove_worker(self, scheduler, worker, *, stimulus_id=None, **kwargs) -> None:  # noqa: ANN001
+        left = sum(1 for k, ts in scheduler.tasks.items()
+                   if self._ours(k) and ts.state in ("queued", "waiting", "processing", "no-worker"))
+        self.removed.append((worker, left))
+
+
+def _watch_report(dask_scheduler) -> tuple[dict[str, int], list[tuple[str, int]]]:  # noqa: ANN001
+    watch = dask_scheduler.plugins[StageWatch.name]
+    return dict(watch.starts), list(watch.removed)
+
+
+def _running(dask_scheduler, prefixes: tuple[str, ...]) -> list[str]:  # noqa: ANN001
+    """Workers running (or holding to run) a task whose key begins with one of ``prefixes``."""
+    return sorted({ts.processing_on.address for k, ts in dask_scheduler.tasks.items()
+                   if isinstance(k, str) and k.startswith(prefixes) and ts.processing_on})
+
+
+# the ingest tasks also slice their chunks for the sections stage
+@pytest.mark.parametrize(("stage", "prefixes"), [("ingest", ("ingest-",)),
+                                                 ("raster", ("bin-", "map-"))])
+def test_killed_worker_does_not_change_the_map(paper_job, clean_map, tmp_path, stage, prefixes):
+    """A worker killed while it runs a task of the stage: the scheduler sees it gone with tasks
+    of the stage still to run, starts some of them again, and the map is the clean run's."""
     cfg = load_job(str(paper_job.job), env={})
     cfg = dataclasses.replace(cfg, store=str(tmp_path / "w.zarr"))
     with Runner(None, workers=2) as runner:
+        runner.client.register_plugin(StageWatch(prefixes))
         pids = runner.client.run(os.getpid)
-        victim = sorted(pids.values())[0]
-        ledger = Path(cfg.store) / "_done" / "sections"
+        ledger = Path(cfg.store) / "_done" / stage
+        killed: list[tuple[str, int]] = []
 
-        def kill_when_sections_start() -> None:
-            deadline = time.monotonic() + 300
+        def kill_when_the_stage_runs() -> None:
+            deadline = time.monotonic() + 600
             while time.monotonic() < deadline:
                 if ledger.exists() and any(p.suffix == ".json" for p in ledger.iterdir()):
-                    os.kill(victim, signal.SIGKILL)
-                    return
+                    busy = [a for a in runner.client.run_on_scheduler(_running, prefixes=prefixes)
+                            if a in pids]
+                    if busy:
+                        os.kill(pids[busy[0]], signal.SIGKILL)
+                        killed.append((busy[0], pids[busy[0]]))
+                        return
                 time.sleep(0.005)
 
-        t = threading.Thread(target=kill_when_sections_start, daemon=True)
+        t = threading.Thread(target=kill_when_the_stage_runs, daemon=True)
         t.start()
         run_job(cfg, runner)
         t.join(timeout=5)
+        starts, removed = runner.client.run_on_scheduler(_watch_report)
+    assert killed, f"no worker was seen running a task of the {stage} stage: nothing was killed"
+    address, pid = killed[0]
     with pytest.raises(ProcessLookupError):
-        os.kill(victim, 0)
+        os.kill(pid, 0)
+    # the scheduler lost that worker while tasks of the stage were still to run ...
+    assert any(w == address and left > 0 for w, left in removed), removed
+    # ... and started some of them again: more starts than tasks
+    assert sum(starts.values()) > len(starts), f"no task of the {stage} stage was rerun"
     assert_same_map(the_map(cfg.store), clean_map)
 
 

@@ -80,8 +80,32 @@ def test_the_pieces_of_a_plane_group_are_those_of_its_rows():
 
 
 def test_pieces_go_to_a_worker_and_back_unchanged():
-    pieces = [Piece("sections-s3-c7", 11, 5, 40_000_000_000, 812, 3), Piece("t", 0, 0, 0, 0, 0)]
-    assert pickle.loads(pickle.dumps(pieces)) == pieces
+    """The items the stage sends to its write tasks, as ``layout`` and ``split_pieces`` make
+    them (a start and a ``Pieces`` table), through pickle and through Dask's own serialiser."""
+    from distributed.protocol import deserialize, serialize
+
+    rng = np.random.default_rng(4)
+    jobs, results = [], []
+    for t in range(6):
+        jobs.append(TileJob(k=t // 2, tile=t % 2, c0=0, c1=1, columns=1))
+        results.append(TileResult(f"sections-s{t}-c7", int(rng.integers(-2, 3)),
+                                  rng.integers(0, 40, size=9).astype(np.int64), 10))
+    _k0, offsets, pieces = layout(results, jobs)
+    n_points = int(offsets[-1])
+    items = split_pieces(pieces, 64, n_points)
+    assert len(items) > 2 and all(isinstance(p, Pieces) for _, p in items)
+    for start, table in items:
+        for back in (pickle.loads(pickle.dumps((start, table))),
+                     deserialize(*serialize((start, table)))):
+            b_start, b_table = back
+            assert b_start == start and isinstance(b_table, Pieces)
+            assert b_table.keys == table.keys
+            assert b_table.table.dtype == np.int64
+            np.testing.assert_array_equal(b_table.table, table.table)
+            assert list(b_table) == list(table)
+    # the pieces of every chunk, read back, are the layout's rows
+    rows = sorted(r for _, t in items for p in t for r in range(p.dst, p.dst + p.n))
+    assert rows == list(range(n_points))
 
 
 def naive_split(pieces, chunk_points, n_points):

@@ -103,10 +103,14 @@ def _tiled(xyz: np.ndarray, width: int, **kw: float) -> Sections:
 def numba_threads(request):
     """Run the test on one numba thread (the one-pass kernel, as on a Dask worker) and on two
     (the two-pass parallel kernels)."""
-    n = min(request.param, numba.config.NUMBA_NUM_THREADS)
+    n = request.param
+    if n > numba.config.NUMBA_NUM_THREADS:
+        # on fewer cores numba starts fewer threads; NUMBA_NUM_THREADS=2 runs these anyway
+        pytest.skip(f"numba has {numba.config.NUMBA_NUM_THREADS} thread(s), the test needs {n}")
     before = numba.get_num_threads()
     numba.set_num_threads(n)
     try:
+        assert numba.get_num_threads() == n
         yield n
     finally:
         numba.set_num_threads(before)

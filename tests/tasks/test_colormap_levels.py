@@ -83,3 +83,14 @@ def test_integer_and_nd_input_keep_their_shape_and_values() -> None:
 def test_a_bad_vmax_is_refused(vmax_m: float) -> None:
     with pytest.raises(ValueError, match="vmax_m must be positive"):
         colorize(np.zeros(3), vmax_m=vmax_m)
+
+
+def test_the_palette_is_the_published_one() -> None:
+    """The five colour stops are the maps' legend: a change to one changes every tile (and the
+    tile server's render version), so it must be made here too, on purpose."""
+    legend = {-1.0: (0, 40, 255), -0.5: (0, 190, 255), 0.0: (20, 200, 40), 0.5: (255, 220, 0),
+              1.0: (255, 0, 0)}
+    assert dict(COLOR_STOPS) == legend
+    lut = lookup_table()
+    for level, colour in zip((0, 64, 128, 192, 256), legend.values(), strict=True):
+        assert tuple(int(c) for c in lut[level, :3]) == colour

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -27,6 +28,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from furnace_wall.pipeline.config import JobConfig, load_job, read_toml
+from furnace_wall.pipeline.inputs import normalise_location
 from furnace_wall.pipeline.job import run_job
 from furnace_wall.pipeline.runner import Runner
 from furnace_wall.storage.errors import FurnaceError, JobError
@@ -132,9 +134,64 @@ def _run_one(item: BatchItem, runner: Runner, force: bool,
                            error=f"{type(exc).__name__}: {exc}")
 
 
+def check_manifest(manifest: Manifest) -> list[JobConfig]:
+    """Refuse a batch before any furnace starts: a job file that is missing or invalid, two
+    furnaces writing the same store (paths and URLs normalised), or a summary that cannot be
+    written. Returns the furnaces' jobs, in manifest order.
+
+    Raises
+    ------
+    FurnaceError
+        Naming the manifest and what is wrong.
+    """
+    jobs = []
+    stores: dict[str, str] = {}
+    for item in manifest.items:
+        try:
+            cfg = load_job(item.job)
+        except FurnaceError as exc:
+            raise JobError(f"{manifest.path}: furnace {item.name!r}: {exc}") from None
+        key = normalise_location(cfg.store)
+        if key in stores:
+            raise JobError(f"{manifest.path}: furnaces {stores[key]!r} and {item.name!r} both "
+                           f"write the store {cfg.store}")
+        stores[key] = item.name
+        jobs.append(cfg)
+    if manifest.summary:
+        check_summary_path(manifest.summary, where=manifest.path)
+    return jobs
+
+
+def check_summary_path(path: str, *, where: str) -> None:
+    """Refuse a summary path that is a folder, under a file, in a folder the user may not write,
+    or a file that is not a summary this command wrote (it is replaced only then)."""
+    out = Path(path)
+    if out.is_dir():
+        raise JobError(f"{where}: summary {path}: is a folder")
+    if out.exists():
+        try:
+            ours = "furnaces" in json.loads(out.read_text(encoding="utf-8"))
+        except (OSError, ValueError, TypeError):
+            ours = False
+        if not ours:
+            raise JobError(f"{where}: summary {path}: a file that is not a batch summary "
+                           "exists there (it is never overwritten)")
+    parent = out.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise JobError(f"{where}: summary {path}: is under {parent}, which is a file")
+    if not os.access(parent if not out.exists() else out, os.W_OK):
+        raise JobError(f"{where}: summary {path}: no permission to write in {parent}")
+
+
 def run_batch(manifest: Manifest, runner: Runner, *, force: bool = False,
               update: Callable[[str, str, int, int], None] | None = None) -> list[BatchResult]:
-    """Run every furnace of the manifest on ``runner``'s cluster; results in manifest order."""
+    """Run every furnace of the manifest on ``runner``'s cluster; results in manifest order.
+
+    The manifest is checked first (:func:`check_manifest`): a batch that cannot finish well
+    does not start."""
+    check_manifest(manifest)
     update = update or (lambda *a: None)
     with ThreadPoolExecutor(max_workers=manifest.concurrency, thread_name_prefix="furnace") as ex:
         futures = [ex.submit(_run_one, item, runner, force, update) for item in manifest.items]

@@ -6,8 +6,10 @@ shows the traceback instead.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -19,7 +21,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from furnace_wall.storage.errors import FurnaceError
+from furnace_wall.storage.errors import FurnaceError, JobError
 
 app = typer.Typer(
     name="furnace",
@@ -218,11 +220,12 @@ def batch(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from furnace_wall.pipeline.batch import load_manifest, run_batch
+    from furnace_wall.pipeline.batch import check_manifest, load_manifest, run_batch
 
     m = load_manifest(manifest)
     if summary:
         m = dataclasses.replace(m, summary=summary)
+    check_manifest(m)  # before the cluster starts: a batch that cannot finish well does not start
     bars = Progress(TextColumn("[bold]{task.fields[furnace]:<14}"), TextColumn("{task.description:<12}"),
                     BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err_console,
                     disable=bool(os.environ.get("FURNACE_NO_PROGRESS")))
@@ -311,9 +314,13 @@ def regions(
         regions_settings,
         regions_table,
     )
+    from furnace_wall.storage.integrity import check_store
     from furnace_wall.storage.store import FurnaceStore
 
+    if min_depth is not None and not (math.isfinite(min_depth) and min_depth > 0):
+        raise JobError(f"--min-depth: {min_depth} is not a depth: a finite number of metres > 0")
     st = FurnaceStore.open(store)
+    check_store(st)
     if method not in st.methods():
         from furnace_wall.storage.errors import StoreError
 
@@ -322,8 +329,6 @@ def regions(
     if stored and (min_depth is None or abs(min_depth - regions_settings(st, method)["min_depth_m"]) < 1e-12):
         table = regions_table(st, method)
     else:
-        if min_depth is not None and not min_depth > 0:
-            raise typer.BadParameter("--min-depth must be > 0")
         with _runner(scheduler or "threads", None, workers, None) as runner:
             table = compute_regions(st, method, runner, min_depth if min_depth else 0.05)
     sys.stdout.write(format_regions(table, fmt.value))
@@ -378,7 +383,26 @@ def main() -> None:
         code = getattr(exc, "exit_code", None)
         if type(exc).__name__ == "Exit" and code is not None:
             sys.exit(code)
-        raise
+        if STATE["debug"]:
+            raise
+        _internal_error(exc)
+
+
+#: errors of the machine, not of the input: exit 1, and the same command resumes once mended
+_SPACE = {errno.ENOSPC, errno.EDQUOT}
+
+
+def _internal_error(exc: BaseException) -> None:
+    """One line for an error that is not the input's (exit 1): a full disk, or a bug."""
+    if isinstance(exc, OSError) and exc.errno in _SPACE:
+        where = exc.filename or "store"
+        err_console.print(f"error: {where}: no space left on the device; free some and run the "
+                          "same command again to resume", markup=False, highlight=False,
+                          soft_wrap=True)
+    else:
+        err_console.print(f"error: internal error: {type(exc).__name__}: {exc} (run with --debug "
+                          "for the traceback)", markup=False, highlight=False, soft_wrap=True)
+    sys.exit(1)
 
 
 if __name__ == "__main__":

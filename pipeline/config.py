@@ -20,6 +20,7 @@ Every table and key is optional except ``scans``; omitted values take the paper'
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import posixpath
 import tomllib
@@ -150,8 +151,10 @@ def _coerce(where: str, cls: type, table: dict[str, Any]) -> Any:
                 value = int(value)
             elif isinstance(default, float) or (default is None and value is not None):
                 value = float(value)
-        except (TypeError, ValueError):
-            raise JobError(f"{where}: {key} = {value!r} is not a number") from None
+                if not math.isfinite(value):
+                    raise ValueError
+        except (TypeError, ValueError, OverflowError):
+            raise JobError(f"{where}: {key} = {value!r} is not a finite number") from None
         kwargs[key] = value
     return cls(**kwargs)
 
@@ -241,6 +244,12 @@ def read_toml(path: str, what: str) -> dict[str, Any]:
             return tomllib.load(f)
     except FileNotFoundError:
         raise JobError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise JobError(f"{path}: is a folder, not a {what}") from None
+    except PermissionError:
+        raise JobError(f"{path}: no permission to read the {what}") from None
+    except UnicodeDecodeError as exc:
+        raise JobError(f"{path}: not UTF-8 text ({exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
         raise JobError(f"{path}: not valid TOML: {exc}") from None
 

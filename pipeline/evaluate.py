@@ -38,6 +38,7 @@ import numpy as np
 
 from furnace_wall.storage import maps
 from furnace_wall.storage.errors import FurnaceError, JobError
+from furnace_wall.storage.integrity import check_store
 from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.frame import AxisFrame
 from furnace_wall.tasks.profile import profile_radius, segments_from_dicts
@@ -57,17 +58,79 @@ ROWS_PER_BLOCK = 256
 
 
 def load_truth(path: str) -> dict[str, Any]:
+    """A simulator truth file, every entry checked: a file that cannot be read, is not JSON or
+    lacks what the scoring reads is a JobError naming the file (and the line, or the entry)."""
     try:
-        with open(path) as f:
-            truth = json.load(f)
+        with open(path, "rb") as f:
+            raw = f.read()
     except FileNotFoundError:
         raise JobError(f"{path}: no such truth file") from None
+    except IsADirectoryError:
+        raise JobError(f"{path}: is a folder, not a truth file") from None
+    except PermissionError:
+        raise JobError(f"{path}: no permission to read the truth file") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise JobError(f"{path}:{line}: not UTF-8 text (a binary file?)") from None
+    try:
+        truth = json.loads(text)
     except json.JSONDecodeError as exc:
         raise JobError(f"{path}:{exc.lineno}: not valid JSON: {exc.msg}") from None
+    except RecursionError:
+        raise JobError(f"{path}: not a simulator truth file (nested too deeply)") from None
+    if not isinstance(truth, dict):
+        raise JobError(f"{path}: not a simulator truth file (not a JSON object)")
     for key in ("axis", "segments", "patches"):
         if key not in truth:
             raise JobError(f"{path}: not a simulator truth file (no {key!r})")
+    _check_truth_entries(path, truth)
     return truth
+
+
+def _entry_error(path: str, where: str, exc: BaseException) -> JobError:
+    why = f"no {exc.args[0]!r}" if isinstance(exc, KeyError) else str(exc) or type(exc).__name__
+    return JobError(f"{path}: {where}: {why}")
+
+
+def _check_truth_entries(path: str, truth: Mapping[str, Any]) -> None:
+    """Parse every entry the scoring reads, as it reads it, and refuse a value that is not
+    finite: the error names the entry (``patches[3]``)."""
+    from furnace_wall.tasks.profile import Segment
+    from furnace_wall.tasks.simulate.wall import Distortion, Patch
+
+    bad = (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError)
+    try:
+        frame = AxisFrame.from_dict(truth["axis"])
+        if not (np.all(np.isfinite(frame.point)) and np.all(np.isfinite(frame.direction))):
+            raise ValueError("not finite")
+    except bad as exc:
+        raise _entry_error(path, "axis", exc) from None
+    for name, parse in (("segments", Segment.from_dict), ("patches", Patch.from_dict)):
+        entries = truth[name]
+        if not isinstance(entries, list) or (name == "segments" and not entries):
+            raise JobError(f"{path}: {name}: a non-empty list expected")
+        for i, e in enumerate(entries):
+            try:
+                if not isinstance(e, dict):
+                    raise TypeError("not a JSON object")
+                parse(e)
+                for key in ("kind", "depth_m") if name == "patches" else ():
+                    if key not in e:
+                        raise KeyError(key)
+                values = [v for v in e.values() if isinstance(v, int | float)]
+                if not all(np.isfinite(values)):
+                    raise ValueError("a value that is not finite")
+            except bad as exc:
+                raise _entry_error(path, f"{name}[{i}]", exc) from None
+    try:
+        dist = truth.get("distortion", {})
+        if not isinstance(dist, dict):
+            raise TypeError("not a JSON object")
+        Distortion.from_dict(dist)
+    except bad as exc:
+        raise _entry_error(path, "distortion", exc) from None
 
 
 def _normal_factor(theta: np.ndarray, z: np.ndarray, segments, model) -> np.ndarray:  # noqa: ANN001
@@ -231,5 +294,6 @@ def evaluate_store(url: str, truth_path: str,
     missing = [m for m in chosen if m not in available]
     if missing:
         raise FurnaceError(f"{url}: no map for method(s) {missing} (maps: {available})")
+    check_store(store, chosen)
     return {"store": url, "truth": truth_path, "preset": truth.get("preset"),
             "methods": {m: evaluate_method(store, m, truth) for m in chosen}}

@@ -24,6 +24,7 @@ import fsspec
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.runner import Finishing, Runner
 from furnace_wall.storage.errors import FurnaceError, StoreError
+from furnace_wall.storage.integrity import check_store
 from furnace_wall.storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exists
 
 log = logging.getLogger(__name__)
@@ -79,10 +80,17 @@ class JobSummary:
 
 
 def open_or_create(cfg: JobConfig, *, force: bool) -> tuple[FurnaceStore, bool]:
-    """The job's store: resumed when it is of the same job, else new. Returns (store, fresh)."""
+    """The job's store: resumed when it is of the same job, else new. Returns (store, fresh).
+
+    The inputs and ``--out`` are checked first (``furnace_wall.pipeline.inputs``): nothing is
+    written for a job that would fail on them."""
+    from furnace_wall.pipeline.inputs import check_job
+
+    check_job(cfg, force=force)
     fp = fingerprint(cfg)
     if store_exists(cfg.store) and not force:
         store = FurnaceStore.open(cfg.store, mode="r+")
+        check_store(store)  # a resumed stage reads what the complete ones wrote
         old = store.attrs.get("fingerprint")
         if store.format_version != FORMAT_VERSION:
             raise StoreError(
@@ -94,9 +102,8 @@ def open_or_create(cfg: JobConfig, *, force: bool) -> tuple[FurnaceStore, bool]:
                 f"{cfg.store}: the store holds another job's results (different inputs or "
                 "parameters); use --force to replace it or choose another --out")
         return store, False
-    if store_exists(cfg.store):
-        remove_store(cfg.store)
-    store = FurnaceStore.create(cfg.store, attrs={
+    # with --force, create() replaces a furnace store's own entries (and nothing else)
+    store = FurnaceStore.create(cfg.store, overwrite=True, attrs={
         "job": cfg.to_dict(), "software": software_versions(), "fingerprint": fp})
     return store, True
 

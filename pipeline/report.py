@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from rich.table import Table
 
 from furnace_wall.storage import maps
+from furnace_wall.storage.integrity import check_store
 from furnace_wall.storage.store import FurnaceStore
 
 
@@ -27,6 +28,7 @@ def _segments_table(segments: list[dict]) -> Table:
 def store_info(url: str) -> Iterator[object]:
     """What a store holds, as printable lines and tables."""
     store = FurnaceStore.open(url)
+    check_store(store)  # a store with arrays missing is an error, not a short account
     a = store.attrs
     job = a.get("job", {})
     yield f"[bold]furnace store[/bold] {url}"

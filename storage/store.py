@@ -106,10 +106,11 @@ def store_exists(url: str) -> bool:
 
 
 def remove_store(url: str) -> None:
-    """Delete a store entirely (used when a fresh run fails on bad input)."""
-    fs, path = _fs_and_path(url)
-    if fs.exists(path):
-        fs.rm(path, recursive=True)
+    """Delete a furnace store's own entries (``furnace_wall.storage.ownership.remove_owned``):
+    never a file or folder the service did not write."""
+    from furnace_wall.storage.ownership import remove_owned
+
+    remove_owned(url)
 
 
 def _inner_chunk(unit: int, most: int) -> int:
@@ -234,12 +235,27 @@ class FurnaceStore:
     # ------------------------------------------------------------------ opening
     @classmethod
     def create(cls, url: str, *, attrs: Mapping[str, Any], overwrite: bool = False) -> FurnaceStore:
-        """Create a new, empty store with the given root attributes."""
-        if store_exists(url) and not overwrite:
-            raise StoreError(f"{url}: a store exists already (use --force to replace it)")
-        group = zarr.open_group(str(url), mode="w", zarr_format=3)
-        base = {"format_version": FORMAT_VERSION, "stages": {}}
-        group.attrs.update({**base, **dict(attrs)})
+        """Create a new, empty store with the given root attributes.
+
+        Only at a new path, an empty folder or (with ``overwrite``) a furnace store, whose own
+        entries are replaced (``furnace_wall.storage.ownership``); the marker is written first.
+        """
+        import uuid
+
+        from furnace_wall.storage import ownership
+
+        kind = ownership.check_out(url, force=overwrite)
+        created = kind is ownership.OutKind.absent
+        if kind is ownership.OutKind.furnace:
+            if store_exists(url) and not overwrite:
+                raise StoreError(f"{url}: a store exists already (use --force to replace it)")
+            created = bool((ownership.read_marker(url) or {}).get("created_folder"))
+            ownership.remove_owned(url)
+        made = ownership.prepare_folder(url)
+        store_id = uuid.uuid4().hex
+        ownership.write_marker(url, created_folder=created or made, store_id=store_id)
+        base = {"format_version": FORMAT_VERSION, "stages": {}, **ownership.marker_attr(store_id)}
+        group = zarr.create_group(str(url), zarr_format=3, attributes={**base, **dict(attrs)})
         return cls(url, group, writable=True)
 
     @classmethod

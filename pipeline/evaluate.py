@@ -103,6 +103,8 @@ def _check_truth_entries(path: str, truth: Mapping[str, Any]) -> None:
     bad = (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError)
     try:
         frame = AxisFrame.from_dict(truth["axis"])
+        if len(frame.point) != 3 or len(frame.direction) != 3:
+            raise ValueError("point and direction need 3 coordinates each")
         if not (np.all(np.isfinite(frame.point)) and np.all(np.isfinite(frame.direction))):
             raise ValueError("not finite")
     except bad as exc:

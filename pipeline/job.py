@@ -103,7 +103,7 @@ def open_or_create(cfg: JobConfig, *, force: bool) -> tuple[FurnaceStore, bool]:
                 "parameters); use --force to replace it or choose another --out")
         return store, False
     # with --force, create() replaces a furnace store's own entries (and nothing else)
-    store = FurnaceStore.create(cfg.store, overwrite=True, attrs={
+    store = FurnaceStore.create(cfg.store, overwrite=force, attrs={
         "job": cfg.to_dict(), "software": software_versions(), "fingerprint": fp})
     return store, True
 

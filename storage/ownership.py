@@ -193,6 +193,14 @@ def _owned(fs: fsspec.AbstractFileSystem, path: str, entry: str) -> bool:
     return fs.isdir(entry) and fs.exists(posixpath.join(entry, "zarr.json"))
 
 
+def holds_more_than_marker(url: str) -> bool:
+    """Whether a furnace store holds any entry of its own besides the marker (a store killed
+    right after its marker was written holds nothing else)."""
+    fs, path = _fs_path(url)
+    return any(posixpath.basename(str(e).rstrip("/")) != MARKER and _owned(fs, path, str(e))
+               for e in fs.ls(path, detail=False))
+
+
 def remove_owned(url: str) -> None:
     """Delete a furnace store's own entries, and its folder when a run made it and nothing else
     is left there. A path that is not a furnace store is left as it is (StoreError)."""

@@ -249,6 +249,9 @@ class FurnaceStore:
         if kind is ownership.OutKind.furnace:
             if store_exists(url) and not overwrite:
                 raise StoreError(f"{url}: a store exists already (use --force to replace it)")
+            if not overwrite and ownership.holds_more_than_marker(url):
+                raise StoreError(f"{url}: a furnace store without its root metadata (zarr.json): "
+                                 "damaged, it cannot be resumed; use --force to replace it")
             created = bool((ownership.read_marker(url) or {}).get("created_folder"))
             ownership.remove_owned(url)
         made = ownership.prepare_folder(url)

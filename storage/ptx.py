@@ -37,6 +37,7 @@ import fsspec
 import numpy as np
 from fsspec.implementations.local import LocalFileSystem
 
+from furnace_wall.storage import ptxchecks
 from furnace_wall.storage.errors import PTXFormatError
 from furnace_wall.storage.localread import RangeReader, aligned_buffer, readinto_at
 from furnace_wall.tasks.textparse import (
@@ -314,7 +315,11 @@ def index_ptx(path: str, chunk_columns: int, *, block_bytes: int = 32 << 20) -> 
     with _ranges(path) as ranges:
         cur = _Cursor(ranges, int(block_bytes))
         while cur.skip_whitespace():
-            scans.append(_index_scan(cur, path, len(scans), int(chunk_columns)))
+            start, line = cur.offset, cur.line
+            try:
+                scans.append(_index_scan(cur, path, len(scans), int(chunk_columns)))
+            except PTXFormatError as exc:  # a blank point line is reported where it is
+                raise ptxchecks.blank_line_instead(path, scans, start, line, exc) from None
         size = cur.base + cur.end
     if not scans:
         what = "file is empty" if size == 0 else "file holds only whitespace, no scan"
@@ -402,6 +407,7 @@ def _scan_header(cur: _Cursor, path: str, index: int) -> ScanHeader:
     # at its first line rather than as a short header
     columns = _parse_count(path, header_line, header(0), "columns", index)
     rows = _parse_count(path, header_line + 1, header(1), "rows", index)
+    ptxchecks.check_points(path, header_line + 1, index, columns, rows)
     position = _parse_numbers(path, header_line + 2, header(2), 3, "scanner position")
     axes = tuple(
         _parse_numbers(path, header_line + 3 + a, header(3 + a), 3, f"scanner {'xyz'[a]} axis")
@@ -467,6 +473,7 @@ def _parse_count(path: str, line: int, text: bytes, what: str, index: int) -> in
         raise PTXFormatError(path, line,
                              f"expected the number of {what} of scan {index + 1} (a positive "
                              f"integer){hint}, found {_shown(text)!r}")
+    ptxchecks.check_count(path, line, what, index, int(s))  # before anything is sized by it
     return int(s)
 
 
@@ -668,6 +675,8 @@ class FileProbe:
         which :func:`read_columns_from` checks at the scan's end (:class:`TextAfterScan`)."""
         if self.text_after is not None:
             return False
+        if self.data_start + 8 * self.header.n_points - 1 > self.size:
+            return False  # its lines ("0 0 0 0" at least) cannot fit: the index says what is cut
         guess = self.data_start + self.header.n_points * self.line_bytes
         return self.size <= factor * guess + 4096
 

@@ -322,7 +322,7 @@ def _run_linked(cfg: JobConfig, store: FurnaceStore, runner: Runner, probes: lis
                 slicing: Slicing | None) -> tuple[list[ScanPlan], list[IngestResult]] | None:
     """Ingest files of one scan each without indexing them first: each scan's chunks are read
     one after another, each task from where the one before found it to start. None when a
-    file holds more than its first scan (every task has ended)."""
+    file holds more than its first scan (every task has ended) or a task found bad input."""
     plans = [ScanPlan(k, _unindexed(probe.header, cfg.ingest.chunk_points))
              for k, probe in enumerate(probes)]
     for p in plans:
@@ -335,6 +335,12 @@ def _run_linked(cfg: JobConfig, store: FurnaceStore, runner: Runner, probes: lis
     try:
         ingest.extend(links, after)
         done = ingest.result()
+    except PTXFormatError:
+        # bad input: the index pass says what is wrong, so that a job says the same of the
+        # same bytes whichever way it reads them (a blank line among the points shifts every
+        # later line: the index sees a bad header where this read sees an empty line)
+        ingest.cancel()
+        return None
     except BaseException:
         ingest.cancel()
         raise
@@ -390,8 +396,8 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
             linked = _run_linked(cfg, store, runner, probes, slicing)
             if linked is not None:
                 return linked
-            # another scan (or text that is not one) after a file's first: the scans are
-            # numbered again, with the index, and every chunk read again
+            # another scan (or text that is not one) after a file's first, or bad input: the
+            # scans are numbered again, with the index, and every chunk read again
             store.clear_ledger(STAGE)
             store.remove_staging("sections")
             done = {}

@@ -139,7 +139,8 @@ def test_files_that_look_like_several_scans_are_indexed_first(furnace, cluster, 
     assert summary.stats["scans"] == 13
 
 
-@pytest.mark.parametrize("damage", ["truncated", "cut in a line", "bad token", "text after"])
+@pytest.mark.parametrize("damage", ["truncated", "cut in a line", "bad token", "text after",
+                                    "blank line"])
 def test_bad_input_fails_as_the_indexed_read_does(furnace, cluster, paths, tmp_path, damage,
                                                   monkeypatch):
     monkeypatch.setattr(ptx, "PROBE_BYTES", 16 << 10)  # it does not see the file's end
@@ -154,6 +155,10 @@ def test_bad_input_fails_as_the_indexed_read_does(furnace, cluster, paths, tmp_p
     elif damage == "bad token":
         i = len(lines) // 3
         lines[i] = b"1.5 x2 " + b" ".join(lines[i].split()[2:])
+        text = b"\n".join(lines)
+    elif damage == "blank line":  # every later line shifts by one
+        blank = len(lines) // 3  # 0-based: line blank + 1
+        lines.insert(blank, b"")
         text = b"\n".join(lines)
     else:
         text += b"not a header\n"
@@ -171,6 +176,7 @@ def test_bad_input_fails_as_the_indexed_read_does(furnace, cluster, paths, tmp_p
             assert not Path(cfg.store).exists()
     assert errors[0] == errors[1]
     assert errors[0][0] == str(bad)
-    want = {"truncated": ["linked"], "cut in a line": ["linked"], "bad token": ["linked"],
-            "text after": ["linked, then indexed"]}[damage]
-    assert paths == [*want, "indexed"]
+    if damage == "blank line":  # where it is, not where the shifted lines end
+        assert errors[0][1:] == (blank + 1, "line has 0 values, expected 4 or 7")
+    # bad input is reported by the index pass, whichever read found it
+    assert paths == ["linked, then indexed", "indexed"]

@@ -77,12 +77,16 @@ def load_manifest(path: str) -> Manifest:
         seen.add(name)
         items.append(BatchItem(name, job))
     meta = data.get("batch", {})
+    if not isinstance(meta, dict):
+        raise JobError(f"{path}: batch must be a table ([batch])")
     summary = meta.get("summary")
+    if summary is not None and not isinstance(summary, str):
+        raise JobError(f"{path}: [batch] summary must be a path (a string)")
     if summary is not None:
         summary = str(base / summary) if not Path(summary).is_absolute() else summary
-    concurrency = int(meta.get("concurrency", 4))
-    if concurrency < 1:
-        raise JobError(f"{path}: [batch] concurrency must be >= 1")
+    concurrency = meta.get("concurrency", 4)
+    if isinstance(concurrency, bool) or not isinstance(concurrency, int) or concurrency < 1:
+        raise JobError(f"{path}: [batch] concurrency must be an integer >= 1")
     return Manifest(str(path), tuple(items), summary, concurrency)
 
 

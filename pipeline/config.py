@@ -178,24 +178,35 @@ def build_config(
     env: dict[str, str] | None = None,
 ) -> JobConfig:
     """A JobConfig from parsed TOML ``data``; ``where`` names the source in error messages."""
-    job = dict(data.get("job", {}))
     unknown = set(data) - set(_TABLES) - {"job"}
     if unknown:
         raise JobError(f"{where}: unknown table(s) {sorted(unknown)}")
+    for tname in ("job", *_TABLES):
+        if not isinstance(data.get(tname, {}), dict):
+            raise JobError(f"{where}: {tname} must be a table ([{tname}])")
+    job = dict(data.get("job", {}))
     scans = job.pop("scans", None)
     if not scans or not isinstance(scans, list) or not all(isinstance(s, str) for s in scans):
         raise JobError(f"{where}: [job] scans must be a non-empty list of file paths")
     store = job.pop("store", None) or "furnace.zarr"
+    if not isinstance(store, str):
+        raise JobError(f"{where}: [job] store must be a path or URL (a string)")
     methods = job.pop("methods", ["nominal"])
     if isinstance(methods, str):
         methods = [m.strip() for m in methods.split(",") if m.strip()]
+    if not isinstance(methods, list) or not all(isinstance(m, str) for m in methods):
+        raise JobError(f"{where}: [job] methods must be a list of names "
+                       f"(known: {', '.join(KNOWN_METHODS)})")
     bad = [m for m in methods if m not in KNOWN_METHODS]
     if bad or not methods:
         raise JobError(f"{where}: unknown method(s) {bad} (known: {', '.join(KNOWN_METHODS)})")
     name = str(job.pop("name", Path(str(store)).stem))
     try:
-        seed = int(job.pop("seed", 0))
-    except (TypeError, ValueError):
+        seed = job.pop("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int | str):
+            raise TypeError
+        seed = int(seed)
+    except (TypeError, ValueError, OverflowError):
         raise JobError(f"{where}: [job] seed must be an integer") from None
     if job:
         raise JobError(f"{where}: unknown key(s) in [job]: {sorted(job)}")
@@ -252,6 +263,8 @@ def read_toml(path: str, what: str) -> dict[str, Any]:
         raise JobError(f"{path}: not UTF-8 text ({exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
         raise JobError(f"{path}: not valid TOML: {exc}") from None
+    except ValueError as exc:  # a path with a NUL byte
+        raise JobError(f"{path!r}: cannot be opened: {exc}") from None
 
 
 def load_job(path: str, *, env: dict[str, str] | None = None) -> JobConfig:

@@ -21,7 +21,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from furnace_wall.storage.errors import FurnaceError, JobError
+from furnace_wall.storage.errors import FurnaceError, JobError, NoSpaceError
 
 app = typer.Typer(
     name="furnace",
@@ -369,7 +369,7 @@ def main() -> None:
         if STATE["debug"]:
             raise
         err_console.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
-        sys.exit(2)
+        sys.exit(1 if isinstance(exc, NoSpaceError) else 2)
     except typer.Abort:
         err_console.print("aborted")
         sys.exit(130)

@@ -8,6 +8,7 @@ marked complete only when all its tasks are done, in stage order.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
@@ -23,7 +24,7 @@ import fsspec
 
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.runner import Finishing, Runner
-from furnace_wall.storage.errors import FurnaceError, StoreError
+from furnace_wall.storage.errors import FurnaceError, NoSpaceError, StoreError
 from furnace_wall.storage.integrity import check_store
 from furnace_wall.storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exists
 
@@ -194,10 +195,16 @@ def run_job(
         if fresh and not store.stages():
             remove_store(cfg.store)  # bad input before anything finished: leave nothing behind
         raise
-    except BaseException:
+    except BaseException as exc:
         for *_, tail in unfinished:
             tail.cancel()
         _stop_warm_up(warm)
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            # the store is kept for the resume: every stage it lists complete is whole
+            raise NoSpaceError(
+                f"{cfg.store}: no space left on its device (stages complete: "
+                f"{', '.join(store.stages()) or 'none'}); free some and run the same command "
+                "again to resume") from exc
         raise
     store.set_attrs(content_version=uuid.uuid4().hex[:12])
     summary.stats["dask_tasks"] = runner.tasks

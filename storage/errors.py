@@ -27,3 +27,8 @@ class JobError(FurnaceError, ValueError):
 
 class StoreError(FurnaceError, OSError):
     """A furnace store that is missing, incomplete or of another job."""
+
+
+class NoSpaceError(StoreError):
+    """The store's file system is full: the store is kept, not marked complete, and the same
+    command resumes once there is space (the CLI exits 1: the input is not at fault)."""

@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import posixpath
+import re
 import time
 from collections.abc import Mapping
 from enum import StrEnum
@@ -43,6 +44,8 @@ MARKER_ATTR = "furnace_store"
 #: folders of the store that are not Zarr nodes (scratch and side files)
 SCRATCH = ("_staging", "_done", "quicklook")
 _SOFTWARE = "furnace-wall"
+#: a root metadata write that a kill cut short (zarr writes ``zarr.<uuid>.partial``, then renames)
+_ZARR_PARTIAL = re.compile(r"zarr\.[0-9a-f]{32}\.partial")
 
 
 class OutKind(StrEnum):
@@ -188,7 +191,8 @@ def prepare_folder(url: str) -> bool:
 
 def _owned(fs: fsspec.AbstractFileSystem, path: str, entry: str) -> bool:
     name = posixpath.basename(entry.rstrip("/"))
-    if name in SCRATCH or name == MARKER or name.startswith("zarr.json"):
+    if name in SCRATCH or name == MARKER or name.startswith("zarr.json") \
+            or _ZARR_PARTIAL.fullmatch(name):
         return True
     return fs.isdir(entry) and fs.exists(posixpath.join(entry, "zarr.json"))
 

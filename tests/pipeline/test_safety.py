@@ -419,3 +419,54 @@ def test_debug_shows_the_traceback(tmp_path, scan):
                           "sync"], capture_output=True, text=True, env=ENV, timeout=300)
     assert res.returncode != 0
     assert "Traceback" in res.stderr and "is a folder" in res.stderr
+
+
+# --------------------------------------------------------------------------- disk full
+
+
+def _tree_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+@pytest.fixture
+def small_fs(finished, tmp_path):
+    """A tmpfs of half the finished store's size (needs root and mount(8))."""
+    store, _ = finished
+    size_kb = max(256, _tree_bytes(store) // 2048)
+    mnt = tmp_path / "small-fs"
+    mnt.mkdir()
+    try:
+        subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(mnt)],
+                       check=True, capture_output=True)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {exc}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_a_full_disk_stops_with_one_line_and_the_same_command_resumes_to_the_same_map(
+        finished, small_fs, furnace):
+    import numpy as np
+
+    from furnace_wall.storage.store import FurnaceStore
+
+    store, files = finished
+    out = small_fs / "s.zarr"
+    args = ("run", files.job, "--out", out, "--scheduler", "sync")
+    code, _, err = furnace(*args)
+    assert code == 1
+    one_error_line(err, out, "no space left")
+    stages = _stages(out)
+    assert "regions" not in stages  # not marked complete
+    assert (out / MARKER).exists()  # kept for the resume
+    subprocess.run(["mount", "-o", "remount,size=64m", str(small_fs)], check=True)
+    code, _, err = furnace(*args)
+    assert code == 0, err
+    got, want = FurnaceStore.open(str(out)), FurnaceStore.open(str(store))
+    assert set(got.stages()) == set(want.stages())
+    a = np.asarray(got.root["maps/nominal/0/difference"][:])
+    b = np.asarray(want.root["maps/nominal/0/difference"][:])
+    assert a.tobytes() == b.tobytes()
+    assert got.attrs["segments"] == want.attrs["segments"]

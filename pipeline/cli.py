@@ -1,7 +1,8 @@
 """The ``furnace`` command line: simulate, ingest, run, demo, evaluate, regions, serve, info.
 
-Bad input exits with status 2 and one line on stderr (``error: FILE:LINE: what``); ``--debug``
-shows the traceback instead.
+Bad input exits with status 2 and one line on stderr (``error: WHERE: what``, WHERE the file
+and line, the store or the option); a full disk, a failed furnace of a batch or an internal error
+exit 1 with one line; ``--debug`` shows the traceback instead (docs/safety.md).
 """
 
 from __future__ import annotations

@@ -93,9 +93,49 @@ def check_job(cfg: JobConfig, *, force: bool = False) -> None:
     Raises
     ------
     JobError
-        A scan that is missing, a folder, or given twice.
+        A scan that is missing, a folder, given twice, or inside the store.
     StoreError
         A store path the service may not write (``furnace_wall.storage.ownership.check_out``).
     """
     check_scans(cfg.scans)
+    store = normalise_location(cfg.store)
+    for url in cfg.scans:
+        if normalise_location(url).startswith(store.rstrip("/") + "/"):
+            # replacing the store (--force) could take the scan with it
+            raise JobError(f"{url}: the scan is inside the store {cfg.store}; move it out first")
     check_out(cfg.store, force=force)
+
+
+def check_simulation_out(out: os.PathLike[str] | str) -> None:
+    """Refuse to simulate into anything but a new or empty folder or an earlier simulation's
+    (whose ``truth.json`` says so): the simulation writes ``scans/``, ``truth.json`` and
+    ``job.toml`` there, over whatever has those names.
+
+    Raises
+    ------
+    JobError
+        Naming the folder.
+    """
+    import json
+
+    path = os.fspath(out)
+    if not os.path.exists(path):
+        parent = os.path.dirname(os.path.abspath(path))
+        while not os.path.exists(parent):
+            parent = os.path.dirname(parent)
+        if not os.path.isdir(parent):
+            raise JobError(f"{path}: is under {parent}, which is a file, not a folder")
+        return
+    if not os.path.isdir(path):
+        raise JobError(f"{path}: is a file; a simulation is written to a folder")
+    if not os.listdir(path):
+        return
+    try:
+        with open(os.path.join(path, "truth.json"), "rb") as f:
+            truth = json.loads(f.read())
+        ours = isinstance(truth, dict) and "preset" in truth and "patches" in truth
+    except (OSError, ValueError):
+        ours = False
+    if not ours:
+        raise JobError(f"{path}: a folder that holds files and no simulation of this service "
+                       "(no simulator truth.json); choose a new or empty folder")

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from furnace_wall.pipeline.config import job_toml
+from furnace_wall.pipeline.inputs import check_simulation_out
 from furnace_wall.storage.errors import JobError
 from furnace_wall.storage.ptx import PTXScan, write_ptx
 from furnace_wall.tasks.simulate import PRESETS, simulate
@@ -41,6 +42,7 @@ def write_simulation(
     if points is not None and points < 1000:
         raise JobError(f"--points must be at least 1000, not {points}")
     out = Path(out)
+    check_simulation_out(out)  # it rewrites only a folder of its own (or a new or empty one)
     (out / "scans").mkdir(parents=True, exist_ok=True)
     try:
         sim = simulate(preset, seed=seed, scale=scale, points=points)

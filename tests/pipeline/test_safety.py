@@ -470,3 +470,30 @@ def test_a_full_disk_stops_with_one_line_and_the_same_command_resumes_to_the_sam
     b = np.asarray(want.root["maps/nominal/0/difference"][:])
     assert a.tobytes() == b.tobytes()
     assert got.attrs["segments"] == want.attrs["segments"]
+
+
+def test_a_scan_inside_the_store_is_refused(tmp_path, scan, furnace):
+    out = tmp_path / "s.zarr"
+    code, _, err = furnace("ingest", scan, "--out", out, "--scheduler", "sync")
+    assert code == 0, err
+    inside = out / "scan.ptx"
+    shutil.copyfile(scan, inside)
+    code, _, err = furnace("ingest", inside, "--out", out, "--scheduler", "sync", "--force")
+    assert code == 2
+    one_error_line(err, inside, "inside the store")
+    assert inside.read_bytes() == scan.read_bytes()
+
+
+def test_simulate_writes_only_into_a_new_empty_or_simulated_folder(tmp_path, furnace):
+    home = user_folder(tmp_path / "home")
+    before = tree_digest(tmp_path)
+    for out in (home, home / "keep.txt", home / "keep.txt" / "x"):
+        code, _, err = furnace("simulate", out, "--preset", "paper-small", "--points", 5000)
+        assert code == 2
+        one_error_line(err, out)
+    assert tree_digest(tmp_path) == before
+    out = home / "empty-sub"
+    for _ in range(2):  # a new (empty) folder, then its own simulation again
+        code, _, err = furnace("simulate", out, "--preset", "paper-small", "--points", 5000)
+        assert code == 0, err
+    assert (out / "truth.json").exists()

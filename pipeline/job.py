@@ -8,6 +8,7 @@ marked complete only when all its tasks are done, in stage order.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
@@ -23,7 +24,8 @@ import fsspec
 
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.runner import Finishing, Runner
-from furnace_wall.storage.errors import FurnaceError, StoreError
+from furnace_wall.storage.errors import FurnaceError, NoSpaceError, StoreError
+from furnace_wall.storage.integrity import check_store
 from furnace_wall.storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exists
 
 log = logging.getLogger(__name__)
@@ -79,10 +81,17 @@ class JobSummary:
 
 
 def open_or_create(cfg: JobConfig, *, force: bool) -> tuple[FurnaceStore, bool]:
-    """The job's store: resumed when it is of the same job, else new. Returns (store, fresh)."""
+    """The job's store: resumed when it is of the same job, else new. Returns (store, fresh).
+
+    The inputs and ``--out`` are checked first (``furnace_wall.pipeline.inputs``): nothing is
+    written for a job that would fail on them."""
+    from furnace_wall.pipeline.inputs import check_job
+
+    check_job(cfg, force=force)
     fp = fingerprint(cfg)
     if store_exists(cfg.store) and not force:
         store = FurnaceStore.open(cfg.store, mode="r+")
+        check_store(store)  # a resumed stage reads what the complete ones wrote
         old = store.attrs.get("fingerprint")
         if store.format_version != FORMAT_VERSION:
             raise StoreError(
@@ -94,9 +103,8 @@ def open_or_create(cfg: JobConfig, *, force: bool) -> tuple[FurnaceStore, bool]:
                 f"{cfg.store}: the store holds another job's results (different inputs or "
                 "parameters); use --force to replace it or choose another --out")
         return store, False
-    if store_exists(cfg.store):
-        remove_store(cfg.store)
-    store = FurnaceStore.create(cfg.store, attrs={
+    # with --force, create() replaces a furnace store's own entries (and nothing else)
+    store = FurnaceStore.create(cfg.store, overwrite=force, attrs={
         "job": cfg.to_dict(), "software": software_versions(), "fingerprint": fp})
     return store, True
 
@@ -187,10 +195,16 @@ def run_job(
         if fresh and not store.stages():
             remove_store(cfg.store)  # bad input before anything finished: leave nothing behind
         raise
-    except BaseException:
+    except BaseException as exc:
         for *_, tail in unfinished:
             tail.cancel()
         _stop_warm_up(warm)
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            # the store is kept for the resume: every stage it lists complete is whole
+            raise NoSpaceError(
+                f"{cfg.store}: no space left on its device (stages complete: "
+                f"{', '.join(store.stages()) or 'none'}); free some and run the same command "
+                "again to resume") from exc
         raise
     store.set_attrs(content_version=uuid.uuid4().hex[:12])
     summary.stats["dask_tasks"] = runner.tasks

@@ -26,6 +26,8 @@ COMPOSE = DEPLOY / "docker" / "compose.yaml"
 DOCKERFILE = DEPLOY / "docker" / "Dockerfile"
 PY = sys.executable
 TILE = "/furnaces/bf2/nominal/tiles/0/0/0.png"
+#: a whole furnace through five services: a minute, several on a loaded machine
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 
 def image_env() -> dict[str, str]:

@@ -26,6 +26,10 @@ RECIPE = DEPLOY / "slurm" / "furnace_batch.py"
 ALL_STAGES = {"ingest", "sections", "fit", "raster", "regions"}
 #: the longest a batch of the three small furnaces may take on a loaded two-core machine
 BATCH_TIMEOUT_S = 400
+#: a whole batch on Slurm workers: tens of seconds, minutes on a loaded machine
+def cluster_test(fn):
+    return pytest.mark.slow(pytest.mark.timeout(900)(fn))
+
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +111,7 @@ def assert_batch_ok(folder: Path, furnaces, local_maps) -> None:
         assert_same_maps(store_maps(str(store)), local_maps[f.name])
 
 
+@cluster_test
 def test_a_batch_on_slurm_workers_gives_the_local_maps(slurm, slurm_env, furnaces, local_maps, tmp_path):
     manifest = write_manifest(tmp_path, furnaces)
     res = subprocess.run(recipe_command(manifest, tmp_path / "logs", "--walltime", "00:30:00"),
@@ -118,6 +123,7 @@ def test_a_batch_on_slurm_workers_gives_the_local_maps(slurm, slurm_env, furnace
     assert all("Registered to:" in t for t in logs.values())
 
 
+@cluster_test
 def test_a_worker_job_cancelled_mid_batch(slurm, slurm_env, furnaces, local_maps, tmp_path):
     manifest = write_manifest(tmp_path, furnaces)
     stores = [tmp_path / "stores" / f"{f.name}.zarr" for f in furnaces]
@@ -151,6 +157,7 @@ def test_a_worker_job_cancelled_mid_batch(slurm, slurm_env, furnaces, local_maps
     assert "worker-lifetime-reached" not in logs[cancelled]
 
 
+@cluster_test
 def test_workers_retire_before_their_walltime_mid_batch(slurm, slurm_env, furnaces, local_maps, tmp_path):
     # a one-minute wall time, workers retiring after 10 s +- 4 s: each worker leaves mid-batch
     # (one furnace at a time keeps the batch longer than a worker's life) and hands over

@@ -5,7 +5,9 @@ the tile server serves them from the stores volume."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
 import re
 import shlex
 import sys
@@ -57,8 +59,6 @@ def local_argv(svc: dict) -> list[str]:
 
 
 def service_env(svc: dict) -> dict[str, str]:
-    import os
-
     env = {**os.environ, **image_env(), "FURNACE_NO_PROGRESS": "1"}
     extra = svc.get("environment") or {}
     if isinstance(extra, list):
@@ -110,10 +110,7 @@ def compose_run(tmp_path_factory):
     sim = write_simulation(tmp / "sim", preset="furnace", seed=5, scale=0.2, points=40_000)
     cfg = load_job(str(job_file), env={})
     assert [Path(s).name for s in cfg.scans] == [p.name for p in sim.scans], "job and scans disagree"
-    import dataclasses
-
-    ref = dataclasses.replace(cfg, scans=tuple(str(p) for p in sim.scans) if isinstance(cfg.scans, tuple)
-                              else [str(p) for p in sim.scans], store=str(tmp / "ref" / "bf2.zarr"))
+    ref = dataclasses.replace(cfg, scans=tuple(str(p) for p in sim.scans), store=str(tmp / "ref" / "bf2.zarr"))
     with Runner("sync") as runner:
         run_job(ref, runner)
 
@@ -130,7 +127,7 @@ def compose_run(tmp_path_factory):
         cli_env = service_env(cli)
         pod_python(pod, WAIT_HTTP.format(url=f"http://objects:{port}/", timeout=60), cli_env)
         # the operator's upload of the scans to the bucket the job names
-        scans = [s for s in cfg.scans]
+        scans = list(cfg.scans)
         bucket = scans[0].split("/")[2]
         pod_python(pod, "import s3fs, sys\nfs = s3fs.S3FileSystem()\n"
                    f"fs.mkdir({bucket!r})\n"
@@ -189,12 +186,9 @@ def test_compose_tile_server_serves_the_stores(compose_run):
     import asyncio
 
     import httpx
-
     from furnace_wall.pipeline.server import create_app
 
-    assert [f["id"] if isinstance(f, dict) else f for f in
-            (compose_run["furnaces"] if isinstance(compose_run["furnaces"], list)
-             else compose_run["furnaces"].get("furnaces", []))] == ["bf2"]
+    assert [f["id"] for f in compose_run["furnaces"]["furnaces"]] == ["bf2"]
     async def local_tile() -> httpx.Response:
         transport = httpx.ASGITransport(app=create_app([compose_run["ref"]]))
         async with httpx.AsyncClient(transport=transport, base_url="http://local") as client:

@@ -159,11 +159,11 @@ def test_a_worker_job_cancelled_mid_batch(slurm, slurm_env, furnaces, local_maps
 
 @cluster_test
 def test_workers_retire_before_their_walltime_mid_batch(slurm, slurm_env, furnaces, local_maps, tmp_path):
-    # a one-minute wall time, workers retiring after 10 s +- 4 s: each worker leaves mid-batch
+    # a one-minute wall time, workers retiring after 8 s +- 3 s: each worker leaves mid-batch
     # (one furnace at a time keeps the batch longer than a worker's life) and hands over
     manifest = write_manifest(tmp_path, furnaces, concurrency=1)
     res = subprocess.run(recipe_command(manifest, tmp_path / "logs", "--walltime", "00:01:00",
-                                        "--lifetime-margin", "50s", "--lifetime-stagger", "4s"),
+                                        "--lifetime-margin", "52s", "--lifetime-stagger", "3s"),
                          env=slurm_env, capture_output=True, text=True, timeout=BATCH_TIMEOUT_S)
     assert res.returncode == 0, res.stderr[-3000:]
     assert_batch_ok(tmp_path, furnaces, local_maps)

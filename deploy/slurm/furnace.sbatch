@@ -10,4 +10,4 @@
 #   sbatch deploy/slurm/furnace.sbatch jobs/manifest.toml        (from the repository root)
 set -euo pipefail
 cd "${SLURM_SUBMIT_DIR:-.}"
-python deploy/slurm/furnace_batch.py "${1:-jobs/manifest.toml}" --max-workers "${MAX_WORKERS:-32}" --walltime "${WORKER_WALLTIME:-02:00:00}" --lifetime-margin "${WORKER_LIFETIME_MARGIN:-10m}" --lifetime-stagger "${WORKER_LIFETIME_STAGGER:-4m}" ${FURNACE_INTERFACE:+--interface "$FURNACE_INTERFACE"} ${SLURM_JOB_PARTITION:+--queue "$SLURM_JOB_PARTITION"}
+python deploy/slurm/furnace_batch.py "${1:-jobs/manifest.toml}" --min-workers "${MIN_WORKERS:-2}" --max-workers "${MAX_WORKERS:-32}" --log-directory "${WORKER_LOG_DIRECTORY:-furnace-workers}" --walltime "${WORKER_WALLTIME:-02:00:00}" --lifetime-margin "${WORKER_LIFETIME_MARGIN:-10m}" --lifetime-stagger "${WORKER_LIFETIME_STAGGER:-4m}" ${FURNACE_INTERFACE:+--interface "$FURNACE_INTERFACE"} ${SLURM_JOB_PARTITION:+--queue "$SLURM_JOB_PARTITION"}

@@ -178,3 +178,19 @@ def test_workers_retire_before_their_walltime_mid_batch(slurm, slurm_env, furnac
     assert min(min(ts) for ts in retired.values()) < summary_at, "no worker retired mid-batch"
     assert not any("DUE TO TIME LIMIT" in t for t in logs.values()), "Slurm killed a worker at its wall time"
     assert len(logs) > 2, "adapt started no replacement worker"
+
+
+@cluster_test
+def test_the_sbatch_script_runs_the_batch_as_a_slurm_job(slurm, slurm_env, furnaces, local_maps, tmp_path):
+    # the driver takes one of the node's two cores, so one worker job at a time
+    manifest = write_manifest(tmp_path, furnaces)
+    env = {**slurm_env, "MIN_WORKERS": "1", "MAX_WORKERS": "1", "FURNACE_INTERFACE": "lo",
+           "WORKER_WALLTIME": "00:30:00", "WORKER_LOG_DIRECTORY": str(tmp_path / "logs")}
+    log = tmp_path / "driver-%j.log"
+    res = subprocess.run(["sbatch", "--wait", f"--output={log}", str(DEPLOY / "slurm" / "furnace.sbatch"),
+                          str(manifest)], env=env, cwd=DEPLOY.parent, capture_output=True, text=True,
+                         timeout=BATCH_TIMEOUT_S)
+    driver_log = "".join(p.read_text(errors="replace") for p in tmp_path.glob("driver-*.log"))
+    assert res.returncode == 0, res.stderr + driver_log[-3000:]
+    assert_batch_ok(tmp_path, furnaces, local_maps)
+    assert "summary:" in driver_log and len(worker_logs(tmp_path / "logs")) >= 1

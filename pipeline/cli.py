@@ -1,7 +1,8 @@
 """The ``furnace`` command line: simulate, ingest, run, demo, evaluate, regions, serve, info.
 
 Bad input exits with status 2 and one line on stderr (``error: FILE:LINE: what``); ``--debug``
-shows the traceback instead.
+shows the traceback instead. ``-v`` logs progress; ``-q`` prints only errors and each command's
+final summary line (no progress bars, no tables); ``--version`` prints the installed version.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ app = typer.Typer(
 # tables stay readable when output goes to a file or a pipe (rich would assume 80 columns)
 console = Console(width=None if sys.stdout.isatty() else 120)
 err_console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
-STATE = {"debug": False}
+STATE = {"debug": False, "quiet": False}
 
 
 class Preset(StrEnum):
@@ -54,20 +55,36 @@ ReportOpt = Annotated[str | None, typer.Option(
     help="Write Dask's HTML performance report to this file (needs the dashboard extra: bokeh).")]
 
 
+def _show_version(value: bool) -> None:
+    if value:
+        from furnace_wall.pipeline.version import package_version
+
+        console.print(f"furnace-wall {package_version()}", markup=False, highlight=False)
+        raise typer.Exit()
+
+
 @app.callback()
 def _main(
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress.")] = False,
+    quiet: Annotated[bool, typer.Option(
+        "--quiet", "-q", help="No progress bars or tables: only errors and the final summary line.")] = False,
+    version: Annotated[bool, typer.Option(
+        "--version", callback=_show_version, is_eager=True, help="Print the version and exit.")] = False,
 ) -> None:
+    if verbose and quiet:
+        raise typer.BadParameter("--verbose and --quiet exclude each other")
     STATE["debug"] = debug
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    STATE["quiet"] = quiet
+    level = logging.INFO if verbose else logging.ERROR if quiet else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
 
 
 def _progress(enabled: bool = True):  # noqa: ANN202
     from furnace_wall.pipeline.progress import StageProgress
 
-    return StageProgress(err_console, enabled=enabled and not os.environ.get("FURNACE_NO_PROGRESS"))
+    return StageProgress(err_console, enabled=enabled and not STATE["quiet"]
+                         and not os.environ.get("FURNACE_NO_PROGRESS"))
 
 
 def _runner(scheduler, scheduler_file, workers, progress, report=None):  # noqa: ANN001, ANN202
@@ -92,6 +109,10 @@ def simulate(
     with _progress() as progress:
         files = write_simulation(out, preset=preset.value, seed=seed, scale=scale, points=points,
                                  progress=progress)
+    if STATE["quiet"]:
+        console.print(f"wrote {len(files.scans)} scan(s), {files.points:,} points, to {files.out} "
+                      f"in {time.perf_counter() - t0:.1f} s", markup=False, highlight=False)
+        return
     console.print(f"wrote {len(files.scans)} scan(s), {files.points:,} points, in "
                   f"{time.perf_counter() - t0:.1f} s")
     console.print(f"  scans  {files.out / 'scans'}\n  truth  {files.truth}\n  job    {files.job}")
@@ -119,7 +140,26 @@ def _config(inputs: list[str], out: str | None, methods: str | None):  # noqa: A
     return config_from_scans(inputs, out, methods=methods.split(",") if methods else None)
 
 
+def summary_line(summary, title: str) -> str:  # noqa: ANN001
+    """One line for ``--quiet``: the title, the points, the regions per method and the time."""
+    parts = [title]
+    stats = summary.stats
+    if isinstance(stats.get("points"), int):
+        parts.append(f"{stats['points']:,} points")
+    regions = {k[len("regions_"):]: v for k, v in stats.items()
+               if k.startswith("regions_") and isinstance(v, int)}
+    if regions:
+        parts.append("regions " + ", ".join(f"{m} {n}" for m, n in regions.items()))
+    if summary.skipped:
+        parts.append("resumed " + "+".join(summary.skipped))
+    parts.append(f"{sum(summary.times_s.values()):.1f} s")
+    return ": ".join(parts[:2]) + "".join(f", {x}" for x in parts[2:])
+
+
 def _print_summary(summary, title: str) -> None:  # noqa: ANN001
+    if STATE["quiet"]:
+        console.print(summary_line(summary, title), markup=False, highlight=False, soft_wrap=True)
+        return
     table = Table(title=title, show_header=True, header_style="bold")
     table.add_column("what")
     table.add_column("value", justify="right")
@@ -166,7 +206,7 @@ def run(
     cfg = _config(inputs, out, methods)
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress,
                                           performance_report) as runner:
-        if runner.dashboard_link:
+        if runner.dashboard_link and not STATE["quiet"]:
             err_console.print(f"dashboard: {runner.dashboard_link}")
         summary = run_job(cfg, runner, force=force)
     _print_summary(summary, f"furnace store {cfg.store}")
@@ -194,7 +234,8 @@ def demo(
         with _runner(scheduler, None, workers, progress) as runner:
             summary = run_job(cfg, runner, force=True)
     _print_summary(summary, "demo: simulated furnace")
-    _demo_report(cfg, files)
+    if not STATE["quiet"]:
+        _demo_report(cfg, files)
 
 
 def _demo_report(cfg, files) -> None:  # noqa: ANN001
@@ -225,14 +266,14 @@ def batch(
         m = dataclasses.replace(m, summary=summary)
     bars = Progress(TextColumn("[bold]{task.fields[furnace]:<14}"), TextColumn("{task.description:<12}"),
                     BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err_console,
-                    disable=bool(os.environ.get("FURNACE_NO_PROGRESS")))
+                    disable=STATE["quiet"] or bool(os.environ.get("FURNACE_NO_PROGRESS")))
     rows = {item.name: bars.add_task("waiting", total=1, furnace=item.name) for item in m.items}
 
     def update(name: str, stage: str, done: int, total: int) -> None:
         bars.update(rows[name], description=stage, completed=done, total=max(total, 1))
 
     with bars, _runner(scheduler, scheduler_file, workers, None, performance_report) as runner:
-        if runner.dashboard_link:
+        if runner.dashboard_link and not STATE["quiet"]:
             err_console.print(f"dashboard: {runner.dashboard_link}")
         results = run_batch(m, runner, force=force, update=update)
     table = Table(title=f"batch {manifest}", header_style="bold")
@@ -243,10 +284,18 @@ def batch(
                       f"{r.points:,}" if r.points is not None else "-",
                       str(r.regions) if r.regions is not None else "-", f"{r.seconds:.1f} s",
                       r.error or "")
-    console.print(table)
-    if m.summary:
-        console.print(f"summary: {m.summary}")
     failed = [r for r in results if r.status != "ok"]
+    if STATE["quiet"]:
+        for r in failed:
+            err_console.print(f"error: {r.name}: {r.error}", markup=False, highlight=False,
+                              soft_wrap=True)
+        console.print(f"batch {manifest}: {len(results) - len(failed)} of {len(results)} ok"
+                      + (f", summary {m.summary}" if m.summary else ""), markup=False,
+                      highlight=False, soft_wrap=True)
+    else:
+        console.print(table)
+        if m.summary:
+            console.print(f"summary: {m.summary}")
     if failed:
         raise typer.Exit(1)
 
@@ -341,7 +390,8 @@ def serve(
     """Stream the maps: tile server and browser viewer (http://HOST:PORT/)."""
     from furnace_wall.pipeline.server.app import serve as run_server
 
-    err_console.print(f"serving {len(stores)} store(s) on http://{host}:{port}/")
+    if not STATE["quiet"]:
+        err_console.print(f"serving {len(stores)} store(s) on http://{host}:{port}/")
     run_server(stores, host, port, tokens)
 
 

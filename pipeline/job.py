@@ -48,12 +48,9 @@ def software_versions() -> dict[str, str]:
 
 
 def _package_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+    from furnace_wall.pipeline.version import package_version
 
-    try:
-        return version("furnace-wall")
-    except PackageNotFoundError:
-        return "0+unknown"
+    return package_version()
 
 
 def fingerprint(cfg: JobConfig) -> str:

@@ -13,8 +13,11 @@ A job file (``job.toml``) looks like::
     interval_m = 0.05
 
 Every table and key is optional except ``scans``; omitted values take the paper's defaults
-(DESIGN.md section 5). ``FURNACE_<TABLE>__<KEY>`` environment variables override the file
+(docs/design.md, "Defaults"). ``FURNACE_<TABLE>__<KEY>`` environment variables override the file
 (``FURNACE_RASTER__PIXEL_M=0.005``).
+
+Each key carries its unit and meaning as field metadata, from which
+``python -m furnace_wall.pipeline.config --reference`` writes ``docs/job-file.md``.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import posixpath
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,66 +36,94 @@ from furnace_wall.storage.errors import JobError
 KNOWN_METHODS = ("nominal", "strips", "bspline", "robust")
 
 
+def _key(default: Any, unit: str, doc: str) -> Any:
+    """A job-file key: its default, its unit ("" when it has none) and what it means."""
+    return field(default=default, metadata={"unit": unit, "doc": doc})
+
+
 @dataclass(frozen=True, slots=True)
 class IngestParams:
-    chunk_points: int = 2_000_000  # points per ingest task and per Zarr chunk of points/
+    chunk_points: int = _key(2_000_000, "points", "Points per ingest task and per Zarr chunk of "
+                             "`points/` (whole grid columns, so about this many).")
 
 
 @dataclass(frozen=True, slots=True)
 class SectionParams:
-    interval_m: float = 0.05
-    jump_factor: float = 4.0
-    chunk_points: int = 1_000_000  # points per chunk of sections/ arrays
+    interval_m: float = _key(0.05, "m", "Spacing of the horizontal slicing planes (paper: 5 cm).")
+    jump_factor: float = _key(4.0, "", "A grid edge longer than this times the shorter neighbouring "
+                              "edge on its grid line is a depth jump (an occluder's silhouette) "
+                              "and is not sliced.")
+    chunk_points: int = _key(1_000_000, "points", "Points per chunk of the `sections/` arrays.")
 
 
 @dataclass(frozen=True, slots=True)
 class CircleParams:
-    band_m: float = 0.10
-    iterations: int = 256
-    min_inliers: int = 50
-    min_inlier_fraction: float = 0.3
+    band_m: float = _key(0.10, "m", "RANSAC inlier band of the circle fit per plane (paper: 10 cm).")
+    iterations: int = _key(256, "", "Most RANSAC samples (3 points each) per plane.")
+    min_inliers: int = _key(50, "points", "A plane's circle is kept with at least this many inliers.")
+    min_inlier_fraction: float = _key(0.3, "", "... and with at least this fraction of the plane's "
+                                      "section points as inliers.")
 
 
 @dataclass(frozen=True, slots=True)
 class AxisParams:
-    band_m: float = 0.05
+    band_m: float = _key(0.05, "m", "Inlier band of the centre line: a circle centre further "
+                         "from the line than this does not vote for it.")
 
 
 @dataclass(frozen=True, slots=True)
 class SegmentParams:
-    tolerance_m: float = 0.02
-    min_length_m: float = 0.3
+    tolerance_m: float = _key(0.02, "m", "Deviation scale of the radius profile's segmentation: a "
+                              "break must change the local fit by more than this (RMS).")
+    min_length_m: float = _key(0.3, "m", "Shortest segment (cylinder, cone or torus) along the axis.")
 
 
 @dataclass(frozen=True, slots=True)
 class RasterParams:
-    pixel_m: float | None = None  # None: from the point spacing on the wall, under 1 cm
-    threshold_m: float = 0.3
-    chunk: int = 512
+    pixel_m: float | None = _key(None, "m", "Map pixel. Unset: from the point spacing on the wall "
+                                 "(about one point a pixel), under 1 cm.")
+    threshold_m: float = _key(0.3, "m", "Points further than this from the reference are not "
+                              "mapped (platforms, inner structures).")
+    chunk: int = _key(512, "pixels", "Side of a map chunk and of a tile block: 128, 256, 512, "
+                      "1024 or 2048.")
 
 
 @dataclass(frozen=True, slots=True)
 class SurfaceParams:
-    strips: int = 16               # strips: angular strips (paper: 16)
-    strip_weight: float = 100.0    # strips: weight of a strip's own points (paper eq. 2)
-    bspline_spans: int = 8         # bspline: knot spans each way per region (paper: 8 x 8)
-    bspline_lambda: float = 1e-4   # bspline / robust: the eq. 4 penalty weight
-    max_feature_m: float = 1.0     # robust: largest deterioration to find, metres
+    strips: int = _key(16, "", "`strips`: angular strips round the wall (paper: 16).")
+    strip_weight: float = _key(100.0, "", "`strips`: weight of a strip's own points against 1 for "
+                               "the others (paper eq. 2).")
+    bspline_spans: int = _key(8, "", "`bspline`: knot spans each way per segmented region "
+                              "(paper: 8 x 8).")
+    bspline_lambda: float = _key(1e-4, "", "`bspline` and `robust`: weight of the "
+                                 "second-difference penalty (paper eq. 4).")
+    max_feature_m: float = _key(1.0, "m", "`robust`: the largest deterioration to find; sets the "
+                                "correction's knot spacing.")
 
 
 @dataclass(frozen=True, slots=True)
 class RegionParams:
-    min_depth_m: float = 0.05
-    min_area_m2: float = 0.01
+    min_depth_m: float = _key(0.05, "m", "Repair depth: regions are connected pixels deeper "
+                              "than this.")
+    min_area_m2: float = _key(0.01, "m2", "Regions smaller than this are dropped.")
 
 
 @dataclass(frozen=True, slots=True)
 class JobConfig:
-    scans: tuple[str, ...]
-    store: str
-    name: str = "furnace"
-    methods: tuple[str, ...] = ("nominal",)
-    seed: int = 0
+    scans: tuple[str, ...] = field(metadata={
+        "unit": "", "shown": "required",
+        "doc": "Scan files in job order (PTX), relative to the job file, or URLs."})
+    store: str = field(metadata={
+        "unit": "", "shown": "`\"furnace.zarr\"`",
+        "doc": "The furnace store to write, relative to the job file, or a URL."})
+    name: str = field(default="furnace", metadata={
+        "unit": "", "shown": "the store's name",
+        "doc": "The furnace's name, kept with the job in the store (the store's file name "
+        "without `.zarr` when not given)."})
+    methods: tuple[str, ...] = _key(("nominal",), "", "Reference methods to map: any of "
+                                    "`nominal`, `strips`, `bspline`, `robust`.")
+    seed: int = _key(0, "", "Seed of every random choice (RANSAC samples): the same seed gives "
+                     "the same maps on any number of workers.")
     ingest: IngestParams = field(default_factory=IngestParams)
     sections: SectionParams = field(default_factory=SectionParams)
     circles: CircleParams = field(default_factory=CircleParams)
@@ -278,3 +310,75 @@ def job_toml(job: dict[str, Any], tables: dict[str, dict[str, Any]] | None = Non
         lines += ["", f"[{name}]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in table.items() if v is not None]
     return "\n".join(lines) + "\n"
+
+
+def _default_text(f: dataclasses.Field) -> str:
+    if "shown" in f.metadata:  # a default that build_config derives, not the field's own
+        return f.metadata["shown"]
+    if f.default is None:
+        return "unset"
+    return f"`{_toml_value(f.default)}`"
+
+
+def _row(f: dataclasses.Field, env: str | None = None) -> str:
+    cells = [f"`{f.name}`", _default_text(f), f.metadata.get("unit") or "-", f.metadata["doc"]]
+    if env is not None:
+        cells.append(env)
+    return "| " + " | ".join(cells) + " |"
+
+
+def reference_markdown() -> str:
+    """``docs/job-file.md``: every job-file key with its default, unit, meaning and override."""
+    head = "| key | default | unit | meaning | environment override |"
+    sep = "|---|---|---|---|---|"
+    lines = [
+        "# Job file reference",
+        "",
+        "<!-- written by `python -m furnace_wall.pipeline.config --reference`; edit the field "
+        "metadata in pipeline/config.py, not this file -->",
+        "",
+        "A job file is TOML: a `[job]` table (the scans, the store, the methods) and optional "
+        "tables of parameters. Every key but `scans` is optional; the defaults are the paper's "
+        "values. Relative paths are taken from the job file's folder. `furnace simulate` writes "
+        "one beside the scans it makes; `furnace run SCAN.ptx ... --out STORE` builds one from "
+        "its arguments.",
+        "",
+        "```toml",
+        "[job]",
+        'scans = ["scans/scan-00.ptx", "scans/scan-01.ptx"]',
+        'store = "furnace-7.zarr"',
+        'methods = ["nominal", "robust"]',
+        "",
+        "[raster]",
+        "pixel_m = 0.005",
+        "```",
+        "",
+        "## Environment overrides",
+        "",
+        "A variable `FURNACE_<TABLE>__<KEY>` (table and key upper-cased, two underscores between "
+        "them) overrides that key of the file, or of the defaults, for every command that reads "
+        "a job: `FURNACE_RASTER__PIXEL_M=0.005 furnace run job.toml`. The value is read as a "
+        "number of the key's type; an unknown key in a known table is an error (exit 2), "
+        "variables of other tables are ignored. The `[job]` table has no overrides: use the "
+        "command's options (`--out`, `--methods`).",
+        "",
+        "Changing any key but `store` and `name` changes the job's fingerprint: a rerun into "
+        "an existing store is refused unless `--force`.",
+        "",
+        "## `[job]`",
+        "",
+        head.replace(" environment override |", ""),
+        sep[:-4],
+    ]
+    lines += [_row(f) for f in dataclasses.fields(JobConfig) if f.name not in _TABLES]
+    for tname, cls in _TABLES.items():
+        lines += ["", f"## `[{tname}]`", "", head, sep]
+        lines += [_row(f, f"`FURNACE_{tname.upper()}__{f.name.upper()}`")
+                  for f in dataclasses.fields(cls)]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--reference"]:
+        sys.exit("usage: python -m furnace_wall.pipeline.config --reference > docs/job-file.md")
+    sys.stdout.write(reference_markdown())

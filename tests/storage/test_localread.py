@@ -12,7 +12,7 @@ import pytest
 import furnace_wall.storage.localread as lr
 from furnace_wall.storage.localread import ALIGN, RangeReader, aligned_buffer
 from furnace_wall.storage.ptx import index_ptx, read_chunk, write_ptx
-from tests.storage.test_ptx import _random_scan
+from tests.helpers.ptxscans import random_scan
 
 SIZE = 3 * lr.DIRECT_BLOCK + 12_345
 
@@ -154,7 +154,7 @@ def test_ptx_reads_are_the_same_from_a_local_file_and_from_fsspec(tmp_path):
     the same bytes on fsspec's memory file system (read through its file object)."""
     local = str(tmp_path / "scan.ptx")
     rng = np.random.default_rng(5)
-    write_ptx(local, [_random_scan(rng, 300, 700, False), _random_scan(rng, 50, 300, True)])
+    write_ptx(local, [random_scan(rng, 300, 700, False), random_scan(rng, 50, 300, True)])
     mem_url = "memory://scans/copy.ptx"
     with fsspec.open(mem_url, "wb") as f, open(local, "rb") as g:
         f.write(g.read())

@@ -25,14 +25,12 @@ from furnace_wall.storage.ptx import (
     read_scan,
     write_ptx,
 )
-
-FIXTURES = Path("/work/shared/fixtures/ptx-pdal")
+from tests.helpers.fixtures import shared_fixture
+from tests.helpers.ptxscans import random_scan
 
 
 def _fixture(name: str) -> str:
-    if not FIXTURES.is_dir():
-        pytest.skip(f"PTX fixtures folder {FIXTURES} is absent")
-    return str(FIXTURES / name)
+    return str(shared_fixture("ptx-pdal", name))
 
 
 # --------------------------------------------------------------------------- naive references
@@ -158,23 +156,6 @@ def test_no_trailing_newline() -> None:
 # --------------------------------------------------------------------------- round trips
 
 
-def _random_scan(rng: np.random.Generator, cols: int, rows: int, rgb: bool) -> PTXScan:
-    xyz = rng.uniform(-30.0, 30.0, (cols, rows, 3))
-    xyz[rng.random((cols, rows)) < 0.15] = np.nan
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    m = np.eye(4)
-    m[:3, :3] = q
-    m[3, :3] = [637012.24, 849028.31, 431.66] + rng.uniform(-5, 5, 3)
-    return PTXScan(
-        xyz=xyz,
-        intensity=rng.uniform(0.0, 1.0, (cols, rows)),
-        matrix=m,
-        scanner_position=tuple(m[3, :3]),
-        scanner_axes=q,
-        rgb=rng.integers(0, 256, (cols, rows, 3), dtype=np.uint8) if rgb else None,
-    )
-
-
 @pytest.mark.parametrize(
     ("shapes", "rgb", "crlf", "chunk_columns", "block_bytes"),
     [
@@ -190,7 +171,7 @@ def _random_scan(rng: np.random.Generator, cols: int, rows: int, rgb: bool) -> P
 def test_round_trip(tmp_path: Path, shapes, rgb: bool, crlf: bool, chunk_columns: int,
                     block_bytes: int) -> None:
     rng = np.random.default_rng(len(shapes) * 100 + chunk_columns + block_bytes)
-    scans = [_random_scan(rng, c, r, rgb) for c, r in shapes]
+    scans = [random_scan(rng, c, r, rgb) for c, r in shapes]
     path = str(tmp_path / "scan.ptx")
     write_ptx(path, scans, decimals=6, crlf=crlf)
     data = Path(path).read_bytes()
@@ -256,7 +237,7 @@ def test_write_failure_leaves_nothing(tmp_path: Path) -> None:
 
 def test_fsspec_urls(tmp_path: Path) -> None:
     rng = np.random.default_rng(3)
-    scan = _random_scan(rng, 6, 4, True)
+    scan = random_scan(rng, 6, 4, True)
     url = "memory://ptx-test/one.ptx"
     write_ptx(url, [scan], crlf=True)
     fs = fsspec.filesystem("memory")
@@ -431,7 +412,7 @@ def test_file_changed_after_indexing(tmp_path: Path) -> None:
 
 def test_read_columns_is_any_column_range_of_the_scan(tmp_path: Path) -> None:
     rng = np.random.default_rng(8)
-    scans = [_random_scan(rng, 9, 5, False), _random_scan(rng, 7, 3, True)]
+    scans = [random_scan(rng, 9, 5, False), random_scan(rng, 7, 3, True)]
     path = str(tmp_path / "two.ptx")
     write_ptx(path, scans)
     for h in index_ptx(path, 1):
@@ -465,7 +446,7 @@ def test_read_columns_in_pieces_is_the_same_read(tmp_path: Path, monkeypatch,
     monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", piece_bytes)
     rng = np.random.default_rng(9)
     path = str(tmp_path / "pieces.ptx")
-    write_ptx(path, [_random_scan(rng, 40, 13, False), _random_scan(rng, 11, 6, True)])
+    write_ptx(path, [random_scan(rng, 40, 13, False), random_scan(rng, 11, 6, True)])
     origin = (637000.0, 849000.0, 430.0)
     for h in index_ptx(path, 1):
         off = h.chunk_offsets
@@ -486,7 +467,7 @@ def test_a_bad_token_in_a_later_piece_names_its_line(tmp_path: Path, monkeypatch
     monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", 200)
     rng = np.random.default_rng(10)
     path = str(tmp_path / "bad-piece.ptx")
-    write_ptx(path, [_random_scan(rng, 40, 13, False)])
+    write_ptx(path, [random_scan(rng, 40, 13, False)])
     (h,) = index_ptx(path, 1)
     lines = Path(path).read_text().split("\n")
     bad = h.data_line + 30 * h.rows + 5  # 1-based: column 30, row 5
@@ -546,7 +527,7 @@ def test_read_columns_from_is_the_indexed_read(tmp_path: Path, monkeypatch, rgb:
     monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", piece_bytes)
     rng = np.random.default_rng(per * 10 + piece_bytes % 97)
     path = str(tmp_path / "on.ptx")
-    write_ptx(path, [_random_scan(rng, 40, 13, rgb)], crlf=crlf)
+    write_ptx(path, [random_scan(rng, 40, 13, rgb)], crlf=crlf)
     if not final_lf:
         Path(path).write_bytes(Path(path).read_bytes().rstrip())
     (h,) = index_ptx(path, 1)
@@ -569,7 +550,7 @@ def test_read_columns_from_is_the_indexed_read(tmp_path: Path, monkeypatch, rgb:
 
 def test_probe_measures_the_lines_and_guesses_several_scans(tmp_path: Path) -> None:
     rng = np.random.default_rng(11)
-    scan = _random_scan(rng, 300, 50, False)
+    scan = random_scan(rng, 300, 50, False)
     one, two = str(tmp_path / "one.ptx"), str(tmp_path / "two.ptx")
     write_ptx(one, [scan])
     write_ptx(two, [scan, scan])
@@ -628,7 +609,7 @@ def test_read_columns_from_names_the_line_of_a_bad_token(tmp_path: Path, monkeyp
     monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", 200)
     rng = np.random.default_rng(12)
     path = str(tmp_path / "bad-on.ptx")
-    write_ptx(path, [_random_scan(rng, 40, 13, False)])
+    write_ptx(path, [random_scan(rng, 40, 13, False)])
     lines = Path(path).read_text().split("\n")
     bad = 11 + 30 * 13 + 5  # 1-based: column 30, row 5
     fields = lines[bad - 1].split()
@@ -645,7 +626,7 @@ def test_offsets_alone_are_the_offsets_of_a_world_read(tmp_path: Path) -> None:
     """``world=False`` parses the same offsets, intensities and colours, without xyz."""
     rng = np.random.default_rng(13)
     path = str(tmp_path / "alone.ptx")
-    write_ptx(path, [_random_scan(rng, 30, 11, True)])
+    write_ptx(path, [random_scan(rng, 30, 11, True)])
     (h,) = index_ptx(path, 1)
     origin = (637000.0, 849000.0, 430.0)
     off = h.chunk_offsets
@@ -668,7 +649,7 @@ def test_a_long_point_line_is_read_as_the_index_reads_it(tmp_path: Path) -> None
     without an index as with one, in buffers that grow past it."""
     rng = np.random.default_rng(14)
     path = str(tmp_path / "long.ptx")
-    write_ptx(path, [_random_scan(rng, 12, 5, False)])
+    write_ptx(path, [random_scan(rng, 12, 5, False)])
     lines = Path(path).read_text().split("\n")
     lines[11 + 23] = lines[11 + 23] + " " * 70_000
     Path(path).write_text("\n".join(lines))

@@ -25,7 +25,7 @@ from furnace_wall.tasks.surfaces.spline_basis import (
     solve_penalised,
     vector_from_control,
 )
-from tests.tasks.walls import (
+from tests.helpers.walls import (
     PAPER,
     PAPER_R,
     TWO_PI,

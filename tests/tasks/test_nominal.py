@@ -21,7 +21,7 @@ from furnace_wall.tasks.surfaces.revolution import (
     offset_revolution_radius,
     segment_table,
 )
-from tests.tasks.walls import fused_against_base_difference
+from tests.helpers.walls import fused_against_base_difference
 
 TWO_PI = 2.0 * np.pi
 

@@ -23,7 +23,7 @@ from furnace_wall.tasks.surfaces.robust import (
     refine,
 )
 from furnace_wall.tasks.surfaces.spline_basis import evaluate_profile_table, evaluate_spline
-from tests.tasks.walls import (
+from tests.helpers.walls import (
     PAPER,
     PAPER_R,
     TWO_PI,

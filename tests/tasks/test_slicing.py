@@ -11,7 +11,7 @@ import pytest
 from furnace_wall.tasks.slicing import Sections, slice_grid, sort_by_plane, sort_offsets_by_plane, tile_block_range
 
 try:  # run as `python -m pytest` from the repository root, or with tests/ as packages
-    from tests.tasks.naive import slice_grid_naive
+    from tests.helpers.naive import slice_grid_naive
 except ImportError:  # pytest's rootdir-less import of tests/tasks
     from naive import slice_grid_naive  # type: ignore[no-redef]
 

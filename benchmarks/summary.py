@@ -3,7 +3,8 @@
     python benchmarks/summary.py [--note TEXT]
 
 Reads the files the other benchmarks wrote (``run-*.json``, ``-cold`` from ``bench_run.py
---cold``; ``ingest.json``, ``tiles.json``, ``table3.json``; a missing one leaves its entries out)
+--cold``; ``ingest.json``, ``tiles.json``, ``table3.json``, ``table3-seeds.json``; a missing one
+leaves its entries out)
 and keeps, for each, the figures a reader compares: medians, per-core rates, stage times, peak
 memory and the ratios between runs of the same session (1 -> 2 workers, all methods or each
 method against nominal).
@@ -19,7 +20,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import RESULTS  # noqa: E402
+from common import RESULTS, WORK  # noqa: E402
 
 FOUR = "nominal+strips+bspline+robust"
 
@@ -74,7 +75,27 @@ def summarise(note: str | None = None) -> dict[str, Any]:
         data = _load(name)
         if data:
             out[name] = {k: v for k, v in data.items() if k != "machine"}
-    return out
+    seeds = _load("table3-seeds")
+    if seeds:  # the counts over seeds, not every seed's scores
+        out["table3_seeds"] = {k: seeds[k] for k in ("seeds", "counts", "markdown") if k in seeds}
+    return relative_stores(out)
+
+
+def relative_stores(obj: Any) -> Any:
+    """``obj`` with every store path under the work folder given relative to it: the summary is
+    committed, and must not carry the path of the checkout it was made in."""
+    if isinstance(obj, dict):
+        return {k: relative_stores(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [relative_stores(v) for v in obj]
+    if isinstance(obj, str) and obj.startswith("/"):
+        path = Path(obj)
+        for root in (WORK.resolve(), WORK):
+            if path.is_relative_to(root):
+                return path.relative_to(root).as_posix()
+        if "benchmarks/work/" in obj:  # made in another checkout
+            return obj.split("benchmarks/work/", 1)[1]
+    return obj
 
 
 def main() -> None:

@@ -127,7 +127,7 @@ def main() -> None:
         "map_megapixels": round(stats.get("map_rows", 0) * stats.get("map_cols", 0) / 1e6, 1),
         "peak_rss_mb_per_worker": rss,
         "dask_tasks": stats.get("dask_tasks"),
-        # PERFORMANCE.md: ~2 ms of scheduling a task on a two-worker LocalCluster
+        # ~2 ms of scheduling a task on a two-worker LocalCluster (benchmarks/README.md)
         "scheduling_share_estimate": round(stats.get("dask_tasks", 0) * 0.002 / whole, 4),
         "cloudcompare_load_s": None if cc is None else round(cc, 3),
         "run_over_cloudcompare_load": None if cc is None else round(whole / cc, 3),

@@ -1,4 +1,4 @@
-"""``furnace evaluate``: score a store's maps against the simulator's truth (DESIGN.md section 7).
+"""``furnace evaluate``: score a store's maps against the simulator's truth (docs/design.md, quality bars).
 
 Each map pixel (theta, z in the fitted frame) is put on the fitted reference surface, taken to
 world coordinates and then to the *true* axis frame, where the truth says which patch it lies in
@@ -13,8 +13,8 @@ and how deep. Per method:
   observed healthy pixels in the top quarter of the fitted profile's height that read wearing
   past 1 cm (``false_red_top``), beside the same fraction below it (``false_red_below``);
 - *depth error*: the median over all observed core pixels of |difference - true depth|;
-- verdict ``Detected`` when every patch is found and false alarms stay under 1 % (DESIGN.md
-  section 7); ``paper_verdict`` is the paper's own criterion (Table 3: "detected when all
+- verdict ``Detected`` when every patch is found and false alarms stay under 1 % (docs/design.md,
+  quality bars); ``paper_verdict`` is the paper's own criterion (Table 3: "detected when all
   scaffolding and wearing regions could be detected"), every patch found whatever the false
   alarms;
 - *regions* (when the store has ``regions/<method>``): each patch deeper than the regions'

@@ -1,4 +1,4 @@
-"""The furnace store: one Zarr v3 hierarchy per furnace and campaign (DESIGN.md section 4).
+"""The furnace store: one Zarr v3 hierarchy per furnace and campaign (docs/design.md, contracts).
 
 Layout::
 
@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 #: 2: points/<k>/xyz as float32 offsets from the scan's origin (1: float64 world metres)
 FORMAT_VERSION = 2
 
-#: fast codecs for bulk float data (PERFORMANCE.md: the v3 default zstd is 3-6x slower)
+#: fast codecs for bulk float data (the v3 default zstd is 3-6x slower: benchmarks/README.md)
 BULK_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle),)
 #: the stored points: float32 offsets from a per-scan origin, the scan's registration translation
 #: to the millimetre (a scanner sees at most tens of metres, where a float32 offset is within 2 um

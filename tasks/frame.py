@@ -1,4 +1,4 @@
-"""The map frame: world points to (theta, z, r) about the furnace axis (DESIGN.md section 4).
+"""The map frame: world points to (theta, z, r) about the furnace axis (docs/design.md, contracts).
 
 For a world point q, with v = q - point:  z = v . direction + point_z / direction_z;
 theta = atan2(v . e2, v . e1) wrapped to [0, 2 pi) (``turn_angle``), where e1 is world +x made
@@ -7,7 +7,7 @@ the axis line.
 
 z is the distance along the axis from the point where the axis crosses world height 0: it is
 the world height for a vertical axis, does not depend on which point of the line is stored, and
-stays near the world height for a tilted axis. (DESIGN.md first wrote z = q . direction; with
+stays near the world height for a tilted axis. (the first design wrote z = q . direction; with
 survey coordinates, x ~ 500 000 m, that moves by ~50 m for a 0.01 degree change of the fitted
 direction, so fitted and true frames could not be compared; this project uses the form above.)
 """

@@ -1,6 +1,6 @@
 """The difference-map grid on the unrolled (theta, z) plane and the min-|difference| scatter kernel.
 
-The map (DESIGN.md section 1 step 5, paper section 3.1) is a float32 raster of ``n_z`` rows by
+The map (docs/design.md, data flow; paper section 3.1) is a float32 raster of ``n_z`` rows by
 ``n_theta`` columns: row 0 is the lowest z, column ``i`` covers theta in
 ``[i, i + 1) * 2 pi / n_theta``. Every measured point is binned to its pixel and the pixel keeps
 the signed difference of smallest magnitude; pixels that no point reaches stay NaN.
@@ -595,7 +595,7 @@ def cylindrical_finite(frame: AxisFrame, xyz: np.ndarray,
     Parameters
     ----------
     frame : AxisFrame
-        The map frame (DESIGN.md section 4).
+        The map frame (docs/design.md, contracts).
     xyz : ndarray
         (..., 3) world points, metres, float64; or, with ``origin``, float32 (or float64)
         metres from ``origin`` (the store's points, read as stored); a point with a non-finite

@@ -1,6 +1,6 @@
 """Deterioration regions of a difference map: band-wise labelling, exact partial sums, merge.
 
-A **region** (DESIGN.md section 1 step 6) is a connected set of observed pixels past the repair
+A **region** (docs/design.md, data flow) is a connected set of observed pixels past the repair
 depth, of one kind: *wearing* (difference ``d >= +min_depth_m``) or *scaffolding*
 (``d <= -min_depth_m``); the two kinds are labelled separately.
 

@@ -4,7 +4,7 @@ Three families, each a kernel ``_foo`` with a typed wrapper ``foo`` beside it:
 
 - line scanning for the index pass: :func:`find_byte`, :func:`skip_whitespace` and
   :func:`record_line_starts`, which walks a buffer counting newlines (vectorised over slices,
-  see PERFORMANCE.md) and records the byte offset of every ``step``-th line start;
+  see benchmarks/README.md) and records the byte offset of every ``step``-th line start;
 - parsing: :func:`parse_floats` (one header line) and :func:`parse_point_lines` (the point lines
   of one chunk: ``x y z intensity [r g b]``, transformed to world and missing returns marked);
 - formatting for the writer: :func:`format_point_lines`, fixed-point decimals into a preallocated

@@ -1,6 +1,6 @@
 """Simulator presets (``paper-*`` and ``furnace``) and the scan generator.
 
-- ``paper-none``, ``paper-small``, ``paper-large`` (seed-paper.md section 4): one cylinder 10 m
+- ``paper-none``, ``paper-small``, ``paper-large`` (the paper's section 4): one cylinder 10 m
   high and 10 m round (R = 10 / (2 pi)) about a vertical axis through the origin, the distortion
   ``A sin(2 pi z / 6.6) sin(2 theta)`` with A = 0 / 0.10 / 0.50 m. The paper's circumferential
   wavelength of 6.6 m would give 10 / 6.6 = 1.52 waves, which does not close at theta = 0, so

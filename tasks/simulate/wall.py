@@ -47,7 +47,7 @@ _ZTAB_STEP_M = 0.05
 BOX_MARGIN_M = 0.01
 #: numeric integration grid (per axis) of the patch area and volume
 _AREA_GRID = 800
-#: the inspectors' repair depth (DESIGN.md section 5): truth.json also gives each patch's area
+#: the inspectors' repair depth (docs/design.md, defaults): truth.json also gives each patch's area
 #: and volume past it (``area_past_repair_m2``, ``volume_past_repair_m3``), what regions measure
 REPAIR_DEPTH_M = 0.05
 

@@ -1,6 +1,6 @@
 """The ``bspline`` reference surface: one bicubic B-spline r = S(theta, z) per segmented region.
 
-The paper's method (seed-paper.md section 3.3, eq. 4), in cylindrical coordinates about the map
+The paper's method (the paper's section 3.3, eq. 4), in cylindrical coordinates about the map
 axis (``furnace_wall.tasks.frame``):
 
 - **Regions.** One surface per profile segment (``furnace_wall.tasks.profile``: cylinder, cone, torus), over

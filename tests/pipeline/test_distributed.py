@@ -25,6 +25,10 @@ from furnace_wall.storage.store import FurnaceStore
 ENV = {**os.environ, "FURNACE_NO_PROGRESS": "1"}
 
 
+# whole jobs on local, multi-process and S3-backed clusters, some with kills
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
 def paper_job(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")

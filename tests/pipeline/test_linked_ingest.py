@@ -26,6 +26,10 @@ SMALL_SCAN = ("3\n2\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 
               + "".join(f"{c}.5 {r}.25 1.0 0.5\n" for c in range(3) for r in range(2)))
 
 
+# whole ingests of a simulated furnace on a local cluster
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
 def furnace(tmp_path_factory):
     out = tmp_path_factory.mktemp("linked")

@@ -17,6 +17,10 @@ from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.frame import AxisFrame
 
 
+# the whole job on a 1.2 M point furnace, shared by every test here
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
 def furnace_job(tmp_path_factory):
     out = tmp_path_factory.mktemp("furnace")

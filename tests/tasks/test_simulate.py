@@ -523,6 +523,7 @@ def test_rays_against_a_naive_march(furnace):
 
 
 
+@pytest.mark.slow  # three whole furnace simulations
 def test_furnace_determinism_threads_and_seed():
     a = simulate("furnace", seed=11, points=24_000)
     b = simulate("furnace", seed=11, points=24_000)

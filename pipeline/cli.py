@@ -23,7 +23,7 @@ from furnace_wall.storage.errors import FurnaceError
 
 app = typer.Typer(
     name="furnace",
-    help="Scaffolding and wearing maps of blast-furnace walls from laser scans (PTX).",
+    help="Scaffolding and wearing maps of blast-furnace walls from laser scans (PTX, E57).",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -32,6 +32,12 @@ app = typer.Typer(
 console = Console(width=None if sys.stdout.isatty() else 120)
 err_console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
 STATE = {"debug": False}
+
+
+class ScanFormat(StrEnum):
+    ptx = "ptx"
+    e57 = "e57"
+    e57_unstructured = "e57-unstructured"
 
 
 class Preset(StrEnum):
@@ -84,14 +90,16 @@ def simulate(
     seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
     scale: Annotated[float, typer.Option("--scale", help="Size of the furnace (1 = 23 m high).")] = 1.0,
     points: Annotated[int | None, typer.Option("--points", help="Total points over all scans.")] = None,
+    file_format: Annotated[ScanFormat, typer.Option(
+        "--format", help="Scan files: PTX, structured E57 or unstructured E57.")] = ScanFormat.ptx,
 ) -> None:
-    """Simulate a scanned furnace: PTX files, the truth (truth.json) and a job file."""
+    """Simulate a scanned furnace: PTX or E57 files, the truth (truth.json) and a job file."""
     from furnace_wall.pipeline.simulate import write_simulation
 
     t0 = time.perf_counter()
     with _progress() as progress:
         files = write_simulation(out, preset=preset.value, seed=seed, scale=scale, points=points,
-                                 progress=progress)
+                                 progress=progress, file_format=file_format.value)
     console.print(f"wrote {len(files.scans)} scan(s), {files.points:,} points, in "
                   f"{time.perf_counter() - t0:.1f} s")
     console.print(f"  scans  {files.out / 'scans'}\n  truth  {files.truth}\n  job    {files.job}")
@@ -113,9 +121,9 @@ def _config(inputs: list[str], out: str | None, methods: str | None):  # noqa: A
             cfg = cfg.replace(methods=build_config(data, where="--methods").methods)
         return cfg.replace(**changes) if changes else cfg
     if not inputs:
-        raise typer.BadParameter("give a job file (.toml) or PTX files")
+        raise typer.BadParameter("give a job file (.toml) or scan files (PTX, E57)")
     if not out:
-        raise typer.BadParameter("--out STORE is required with PTX files")
+        raise typer.BadParameter("--out STORE is required with scan files")
     return config_from_scans(inputs, out, methods=methods.split(",") if methods else None)
 
 
@@ -135,13 +143,13 @@ def _print_summary(summary, title: str) -> None:  # noqa: ANN001
 
 @app.command()
 def ingest(
-    scans: Annotated[list[str], typer.Argument(help="PTX files, in job order.")],
+    scans: Annotated[list[str], typer.Argument(help="Scan files (PTX, E57), in job order.")],
     out: Annotated[str, typer.Option("--out", "-o", help="The furnace store to write.")],
     force: Annotated[bool, typer.Option("--force", help="Replace a store of another job.")] = False,
     scheduler: SchedulerOpt = None, scheduler_file: SchedulerFileOpt = None,
     workers: WorkersOpt = None,
 ) -> None:
-    """Index and ingest PTX files and slice them into sections (no maps)."""
+    """Index and ingest scan files (PTX, E57) and slice them into sections (no maps)."""
     from furnace_wall.pipeline.job import run_job
 
     cfg = _config(scans, out, None)
@@ -152,7 +160,7 @@ def ingest(
 
 @app.command()
 def run(
-    inputs: Annotated[list[str], typer.Argument(help="A job file (.toml) or PTX files.")],
+    inputs: Annotated[list[str], typer.Argument(help="A job file (.toml) or scan files (PTX, E57).")],
     out: Annotated[str | None, typer.Option("--out", "-o", help="The furnace store.")] = None,
     methods: Annotated[str | None, typer.Option(
         "--methods", help="Comma-separated: nominal,strips,bspline,robust.")] = None,

@@ -1,4 +1,12 @@
-"""``furnace simulate``: a simulated furnace written as real PTX files, truth.json and job.toml."""
+"""``furnace simulate``: a simulated furnace written as real PTX or E57 files, truth.json and
+job.toml.
+
+The formats hold the same scans: PTX text with 6 decimals; E57 structured (every grid cell a
+record with its row and column index, missing returns flagged invalid, as a scanner's own
+export) or unstructured (only the valid points, no indices, as software writes a registered
+scan), both with the coordinates rounded to the same 6 decimals and the registration as the
+scan's pose, so a store made from either equals the PTX one within float32.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +16,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from furnace_wall.pipeline.config import job_toml
 from furnace_wall.storage.errors import JobError
+from furnace_wall.storage.e57 import E57Write, write_e57
 from furnace_wall.storage.ptx import PTXScan, write_ptx
+from furnace_wall.tasks.pose import matrix_quaternion
 from furnace_wall.tasks.simulate import PRESETS, simulate
+
+#: what ``--format`` takes: the file format of the scans written
+FORMATS = ("ptx", "e57", "e57-unstructured")
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,8 +47,12 @@ def write_simulation(
     points: int | None = None,
     methods: list[str] | None = None,
     progress: Any = None,
+    file_format: str = "ptx",
 ) -> SimulationFiles:
-    """Simulate ``preset`` and write ``OUT/scans/*.ptx``, ``OUT/truth.json``, ``OUT/job.toml``."""
+    """Simulate ``preset`` and write ``OUT/scans/*.ptx`` (or ``*.e57``: ``file_format`` one of
+    :data:`FORMATS`), ``OUT/truth.json``, ``OUT/job.toml``."""
+    if file_format not in FORMATS:
+        raise JobError(f"unknown --format {file_format!r} (known: {', '.join(FORMATS)})")
     if preset not in PRESETS:
         raise JobError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
     if not scale > 0:
@@ -52,10 +71,19 @@ def write_simulation(
     advance = ctx.__enter__() if ctx is not None else (lambda: None)
     try:
         for i, scan in enumerate(sim.scans()):
-            path = out / "scans" / f"scan-{i:02d}.ptx"
-            write_ptx(str(path), [PTXScan(
-                xyz=scan.xyz, intensity=scan.intensity, matrix=scan.matrix,
-                scanner_position=scan.scanner_position, scanner_axes=scan.scanner_axes)])
+            if file_format == "ptx":
+                path = out / "scans" / f"scan-{i:02d}.ptx"
+                write_ptx(str(path), [PTXScan(
+                    xyz=scan.xyz, intensity=scan.intensity, matrix=scan.matrix,
+                    scanner_position=scan.scanner_position, scanner_axes=scan.scanner_axes)])
+            else:
+                path = out / "scans" / f"scan-{i:02d}.e57"
+                m = np.asarray(scan.matrix, dtype=np.float64)
+                write_e57(str(path), [E57Write(
+                    xyz=scan.xyz, intensity=scan.intensity,
+                    rotation=tuple(matrix_quaternion(m[:3, :3].T)),
+                    translation=tuple(m[3, :3]), name=f"scan {i:02d}")],
+                    structured=file_format == "e57")
             paths.append(path)
             total += int(scan.xyz.shape[0] * scan.xyz.shape[1])
             advance()

@@ -27,3 +27,15 @@ class JobError(FurnaceError, ValueError):
 
 class StoreError(FurnaceError, OSError):
     """A furnace store that is missing, incomplete or of another job."""
+
+
+class E57FormatError(FurnaceError, ValueError):
+    """An E57 file that cannot be read or gridded: names the file and what is wrong."""
+
+    def __init__(self, path: str, message: str) -> None:
+        self.path = str(path)
+        self.message = message
+        super().__init__(f"{self.path}: {message}")
+
+    def __reduce__(self):  # noqa: ANN204 - exceptions cross process boundaries (Dask workers)
+        return (type(self), (self.path, self.message))

@@ -20,6 +20,10 @@ The last task of a file checks that only whitespace follows its scan; where a fi
 (another scan, or text the index pass reports as bad input), the job goes back to the index
 pass from scratch once every task has ended, since every later scan's number changes.
 
+E57 files (recognised by their signature, in any mix with PTX) are indexed and ingested by
+:mod:`furnace_wall.pipeline.stages.ingest_e57`: one index task a file, one ingest task a scan,
+the scans numbered in job order with the PTX ones.
+
 With ``slicing`` (every job that goes on to the sections stage), an ingest task also parses the
 halo columns its tile needs (``furnace_wall.tasks.slicing.tile_block_range``: one column before, two after),
 slices its columns' wireframe while the points are in memory and stages the tile for the
@@ -38,8 +42,15 @@ import numpy as np
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.plancheck import check_disjoint
 from furnace_wall.pipeline.runner import Runner
+from furnace_wall.pipeline.stages.ingest_e57 import (
+    E57Job,
+    E57ScanHeader,
+    index_e57,
+    ingest_e57_scan,
+)
 from furnace_wall.pipeline.stages.sections import TileJob, sections_origin, stage_tile
 from furnace_wall.storage import ptx
+from furnace_wall.storage.e57 import BLOCK_RECORDS, is_e57
 from furnace_wall.storage.errors import PTXFormatError
 from furnace_wall.storage.ptx import (
     FileProbe,
@@ -106,7 +117,13 @@ class ChunkJob:
 
 
 def _index_file(path: str) -> list[ScanHeader]:
-    return index_ptx(path, 1)
+    # E57 by its signature, whatever the file's name (furnace_wall.pipeline.stages.ingest_e57)
+    return list(index_e57(path)) if is_e57(path) else index_ptx(path, 1)
+
+
+def _probe_file(path: str, block_bytes: int) -> FileProbe | None:
+    """A PTX file's probe; None for an E57 file (read by record, never link after link)."""
+    return None if is_e57(path) else probe_ptx(path, block_bytes)
 
 
 def regroup(header: ScanHeader, chunk_points: int) -> ScanHeader:
@@ -385,8 +402,8 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
     if runner.distributed and not done and \
             len(cfg.scans) >= LINKED_FILES_PER_WORKER * runner.n_workers:
         # read by the workers, as the index pass is: the driver may not see the scans' paths
-        probes = runner.map("probe", probe_ptx, list(cfg.scans), ptx.PROBE_BYTES)
-        if all(p.one_scan_likely() for p in probes):
+        probes = runner.map("probe", _probe_file, list(cfg.scans), ptx.PROBE_BYTES)
+        if all(p is not None and p.one_scan_likely() for p in probes):
             linked = _run_linked(cfg, store, runner, probes, slicing)
             if linked is not None:
                 return linked
@@ -404,11 +421,14 @@ def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict
     chunks start as soon as it and every file before it are indexed."""
     index = runner.submit("index", _index_file, list(cfg.scans))
     ingest = runner.submit("ingest", ingest_chunk, [], store.url, slicing)
+    # an E57 scan is one task (libE57 reads a scan front to back), results one a chunk
+    ingest_e57 = runner.submit("ingest-e57", ingest_e57_scan, [], store.url, slicing)
+    e57_block = min(BLOCK_RECORDS, max(1 << 16, cfg.ingest.chunk_points))
     try:
         per_file: dict[int, list[ScanHeader]] = {}
         plans: list[ScanPlan] = []
-        chunk_order: list[ChunkJob] = []
         todo: list[ChunkJob] = []
+        todo_e57: list[E57Job] = []
         next_file = 0
         origin = None  # the sections' origin: scan 0's, once its arrays exist
         for i, headers in index.completed():
@@ -427,8 +447,14 @@ def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict
                         store.mark_task_done(STAGE, marker, _arrays_info(h))
                     if slicing is not None and origin is None:
                         origin = sections_origin(store)  # read once here, not in every task
+                    if isinstance(h, E57ScanHeader):
+                        e57 = E57Job(p.k, p.header, e57_block, origin)  # type: ignore[arg-type]
+                        if fresh_arrays or any(key not in done for key in e57.keys()):
+                            for key in e57.keys():
+                                done.pop(key, None)
+                            todo_e57.append(e57)
+                        continue
                     jobs = chunk_jobs(p, h, origin)
-                    chunk_order += jobs
                     if fresh_arrays:
                         for j in jobs:
                             done.pop(j.key, None)
@@ -438,17 +464,22 @@ def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict
                 next_file += 1
             if runner.distributed:  # start them now, beside the files still being indexed
                 ingest.extend(todo)
-                todo = []
+                ingest_e57.extend(todo_e57)
+                todo, todo_e57 = [], []
         ingest.extend(todo)
-        fresh = iter(ingest.result())
+        ingest_e57.extend(todo_e57)
+        fresh = {task_key(r.k, r.chunk): r
+                 for r in ingest.result() + [r for rs in ingest_e57.result() for r in rs]}
     except BaseException:
         index.cancel()
         ingest.cancel()
+        ingest_e57.cancel()
         raise
     results = []
-    for j in chunk_order:
-        info = done.get(j.key)
-        results.append(next(fresh) if info is None
-                       else IngestResult(j.plan.k, j.chunk, int(info["points"]),
-                                         int(info["missing"])))
+    for p in plans:
+        for c in range(p.n_chunks):
+            key = task_key(p.k, c)
+            info = done.get(key)
+            results.append(fresh[key] if info is None
+                           else IngestResult(p.k, c, int(info["points"]), int(info["missing"])))
     return plans, results

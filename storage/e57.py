@@ -358,7 +358,7 @@ class E57Write:
 
 def write_e57(path: str, scans: Sequence[E57Write], *, structured: bool = True,
               spherical: bool = False, decimals: int | None = 6,
-              block_records: int = BLOCK_RECORDS) -> None:
+              block_records: int = BLOCK_RECORDS, shuffle_seed: int | None = None) -> None:
     """Write scans to one E57 file, atomically (a temporary file renamed into place).
 
     Parameters
@@ -377,6 +377,9 @@ def write_e57(path: str, scans: Sequence[E57Write], *, structured: bool = True,
         ``decimals`` holds); None keeps them as they are.
     block_records : int
         Records written at a time.
+    shuffle_seed : int or None
+        Write the records in a random order drawn from this seed (files whose records do not
+        come column after column, for the readers' tests); None: column after column.
 
     Raises
     ------
@@ -394,7 +397,8 @@ def write_e57(path: str, scans: Sequence[E57Write], *, structured: bool = True,
         try:
             _write_header(imf)
             for k, scan in enumerate(scans):
-                _write_scan(imf, scan, k, structured, spherical, decimals, block_records)
+                _write_scan(imf, scan, k, structured, spherical, decimals, block_records,
+                            shuffle_seed)
         finally:
             imf.close()
         os.replace(tmp, path)
@@ -427,7 +431,7 @@ def _struct(imf: object, values: dict[str, object]) -> object:
 
 
 def _write_scan(imf: object, scan: E57Write, k: int, structured: bool, spherical: bool,
-                decimals: int | None, block_records: int) -> None:
+                decimals: int | None, block_records: int, shuffle_seed: int | None) -> None:
     xyz = np.asarray(scan.xyz, dtype=np.float64)
     if xyz.ndim != 3 or xyz.shape[2] != 3:
         raise ValueError(f"scan {k + 1}: xyz must be (columns, rows, 3), not {xyz.shape}")
@@ -460,6 +464,9 @@ def _write_scan(imf: object, scan: E57Write, k: int, structured: bool, spherical
         data["columnIndex"], data["rowIndex"] = ci, ri
         data["sphericalInvalidState" if spherical else "cartesianInvalidState"] = \
             (~valid).astype(np.int64)
+    if shuffle_seed is not None:
+        order = np.random.default_rng([shuffle_seed, k]).permutation(data["intensity"].size)
+        data = {f: a[order] for f, a in data.items()}
     node = libe57.StructureNode(imf)
     node.set("guid", libe57.StringNode(imf, "{%s}" % uuid.uuid5(uuid.NAMESPACE_URL, f"scan{k}")))
     node.set("name", libe57.StringNode(imf, scan.name or f"scan {k + 1}"))

@@ -45,6 +45,12 @@ TWO_PI = 2.0 * math.pi
 OFF_GRID_TOLERANCE = 0.25
 #: the gap between scatter and step must be at least this factor (a real grid's is > 100)
 MIN_SPLIT_RATIO = 8.0
+#: the coarsest grid step taken (16 lines a turn, the simulator's coarsest), radians
+MAX_STEP_RAD = TWO_PI / 16
+#: grid lines a sample must span (fewer: its gaps are no step, e.g. a small object's wrap)
+MIN_LINES = 4
+#: share of a sample that may lie off its lattice
+MAX_OFF_GRID = 0.01
 #: gaps below this are angles equal to rounding (radians)
 _TINY_RAD = 1e-12
 
@@ -118,10 +124,13 @@ def estimate_step(values_rad: np.ndarray, *, circular: bool, what: str) -> tuple
     upper = gaps[j + 1:]
     # on a grid, most neighbours share a line: the steps are one gap a line, the others
     # scatter; points with angles all different are no grid however their gaps split
-    if ratio < MIN_SPLIT_RATIO or upper.size > v.size // 3:
+    if ratio < MIN_SPLIT_RATIO or upper.size > v.size // 3 or upper.size < MIN_LINES - 1:
         raise NotAGrid(f"the {what}s do not fall on lines of equal angle (no clear step between "
                        f"neighbouring angles)")
     step0 = float(np.median(upper))
+    if step0 > MAX_STEP_RAD:
+        raise NotAGrid(f"the {what}s are {math.degrees(step0):.3g} degrees apart: no scanner's "
+                       f"grid (at most {math.degrees(MAX_STEP_RAD):.3g})")
     ref = float(s[0])
     rel = v - ref
     if circular:
@@ -135,9 +144,9 @@ def estimate_step(values_rad: np.ndarray, *, circular: bool, what: str) -> tuple
         step = step0
     a = float(np.median(rel - step * k))
     off = np.abs((rel - a) / step - k) > OFF_GRID_TOLERANCE
-    if off.mean() > 0.01:
-        raise NotAGrid(f"{off.mean():.0%} of the points lie off the {what} lines "
-                       f"{math.degrees(step) * 1000:.3g} mdeg apart that fit the rest")
+    if off.mean() > MAX_OFF_GRID:
+        raise NotAGrid(f"{off.mean():.1%} of the points lie off the {what} lines "
+                       f"{math.degrees(step):.4g} degrees apart that fit the rest")
     return step, ref + a
 
 

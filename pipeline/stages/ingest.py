@@ -421,8 +421,9 @@ def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict
     chunks start as soon as it and every file before it are indexed."""
     index = runner.submit("index", _index_file, list(cfg.scans))
     ingest = runner.submit("ingest", ingest_chunk, [], store.url, slicing)
-    # an E57 scan is one task (libE57 reads a scan front to back), results one a chunk
-    ingest_e57 = runner.submit("ingest-e57", ingest_e57_scan, [], store.url, slicing)
+    # an E57 scan is one task (libE57 reads a scan front to back), results one a chunk;
+    # started with the first E57 scan
+    ingest_e57 = None
     e57_block = min(BLOCK_RECORDS, max(1 << 16, cfg.ingest.chunk_points))
     try:
         per_file: dict[int, list[ScanHeader]] = {}
@@ -462,18 +463,26 @@ def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict
                     else:
                         todo += [j for j in jobs if j.key not in done]
                 next_file += 1
+            if todo_e57 and ingest_e57 is None:
+                ingest_e57 = runner.submit("ingest-e57", ingest_e57_scan, [], store.url,
+                                           slicing)
             if runner.distributed:  # start them now, beside the files still being indexed
                 ingest.extend(todo)
-                ingest_e57.extend(todo_e57)
-                todo, todo_e57 = [], []
+                todo = []
+                if ingest_e57 is not None:
+                    ingest_e57.extend(todo_e57)
+                    todo_e57 = []
         ingest.extend(todo)
-        ingest_e57.extend(todo_e57)
-        fresh = {task_key(r.k, r.chunk): r
-                 for r in ingest.result() + [r for rs in ingest_e57.result() for r in rs]}
+        e57_done = []
+        if ingest_e57 is not None:
+            ingest_e57.extend(todo_e57)
+            e57_done = [r for rs in ingest_e57.result() for r in rs]
+        fresh = {task_key(r.k, r.chunk): r for r in ingest.result() + e57_done}
     except BaseException:
         index.cancel()
         ingest.cancel()
-        ingest_e57.cancel()
+        if ingest_e57 is not None:
+            ingest_e57.cancel()
         raise
     results = []
     for p in plans:

@@ -412,7 +412,7 @@ def _write_header(imf: object) -> None:
     root = imf.root()  # type: ignore[attr-defined]
     imf.extensionsAdd("", libe57.E57_V1_0_URI)  # type: ignore[attr-defined]
     root.set("formatName", libe57.StringNode(imf, "ASTM E57 3D Imaging Data File"))
-    root.set("guid", libe57.StringNode(imf, "{%s}" % uuid.uuid5(uuid.NAMESPACE_URL, "furnace")))
+    root.set("guid", libe57.StringNode(imf, f"{{{uuid.uuid5(uuid.NAMESPACE_URL, 'furnace')}}}"))
     root.set("versionMajor", libe57.IntegerNode(imf, libe57.E57_FORMAT_MAJOR))
     root.set("versionMinor", libe57.IntegerNode(imf, libe57.E57_FORMAT_MINOR))
     root.set("coordinateMetadata", libe57.StringNode(imf, ""))
@@ -468,7 +468,7 @@ def _write_scan(imf: object, scan: E57Write, k: int, structured: bool, spherical
         order = np.random.default_rng([shuffle_seed, k]).permutation(data["intensity"].size)
         data = {f: a[order] for f, a in data.items()}
     node = libe57.StructureNode(imf)
-    node.set("guid", libe57.StringNode(imf, "{%s}" % uuid.uuid5(uuid.NAMESPACE_URL, f"scan{k}")))
+    node.set("guid", libe57.StringNode(imf, f"{{{uuid.uuid5(uuid.NAMESPACE_URL, f'scan{k}')}}}"))
     node.set("name", libe57.StringNode(imf, scan.name or f"scan {k + 1}"))
     pose = libe57.StructureNode(imf)
     pose.set("rotation", _struct(imf, dict(zip("wxyz", scan.rotation, strict=True))))

@@ -282,12 +282,11 @@ def ingest_e57_scan(job: E57Job, store_url: str, slicing: object | None) -> list
     m = h.matrix_array()
     origin = registration_origin(m)
     chunks = _Chunks(store, k, h)
-    fields = list(scan.coordinate_fields)
-    for f in ([scan.invalid_field] if scan.invalid_field else []) + \
-            (["intensity"] if scan.intensity_limits else []) + \
-            (["colorRed", "colorGreen", "colorBlue"] if scan.has_rgb else []) + \
-            (["columnIndex", "rowIndex"] if scan.structured else []):
-        fields.append(f)
+    fields = list(scan.coordinate_fields) + \
+        ([scan.invalid_field] if scan.invalid_field else []) + \
+        (["intensity"] if scan.intensity_limits else []) + \
+        (["colorRed", "colorGreen", "colorBlue"] if scan.has_rgb else []) + \
+        (["columnIndex", "rowIndex"] if scan.structured else [])
     records = dropped = collisions = 0
     for block in read_blocks(scan, fields, job.block_records):
         n = block[fields[0]].shape[0]

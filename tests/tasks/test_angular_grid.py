@@ -80,10 +80,8 @@ def test_two_stations_merged_are_no_grid():
     a, _, _ = scan_points(200, 80, seed=2)
     b, _, _ = scan_points(200, 80, seed=3)
     merged = np.concatenate([a, b + np.array([1.3, -0.4, 0.2])])
-    az, el = scanner_angles(*merged.T)
     with pytest.raises(NotAGrid):
-        estimate_step(az, circular=True, what="azimuth")
-        estimate_step(el, circular=False, what="elevation")
+        rebuild(merged)
 
 
 def test_a_random_cloud_is_no_grid():

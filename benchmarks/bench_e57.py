@@ -1,0 +1,167 @@
+"""PTX beside structured E57: the same simulated furnace ingested and run end to end in one run.
+
+    python benchmarks/bench_e57.py [--points 60] [--repeats 1] [--workers 2]
+
+For each format: the ingest stage (with the slicing it does while the points are in memory) and
+the whole job (every stage, methods nominal and robust), points per second per core (median of
+the repeats), the peak RSS of every Dask worker; then a profile of one E57 scan's ingest task
+in this process (where its time goes: libE57's decoding, the conversion to grid cells, the
+scatter kernel, the Zarr writes, the sections tiles). Results go to
+``benchmarks/results/e57.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import dataclasses
+import os
+import pstats
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # the repository
+
+from common import WORK, clear_store, machine, median, worker_peak_rss_mb, write_results  # noqa: E402
+
+FORMATS = ("ptx", "e57")
+METHODS = ("nominal", "robust")
+
+
+def simulated(points: int, file_format: str, seed: int = 11) -> Path:
+    """The furnace of about ``points`` points in ``file_format`` (made once, kept)."""
+    from furnace_wall.pipeline.simulate import write_simulation
+
+    out = WORK / f"furnace-{points / 1e6:g}M-s{seed}-{file_format}"
+    if not (out / "job.toml").exists():
+        t0 = time.perf_counter()
+        write_simulation(out, preset="furnace", seed=seed, points=points,
+                         file_format=file_format)
+        print(f"simulated {points:,} points as {file_format} in "
+              f"{time.perf_counter() - t0:.1f} s -> {out}", file=sys.stderr)
+    return out
+
+
+def warm(files: list[Path]) -> None:
+    for f in files:
+        with open(f, "rb") as fh:
+            while fh.read(1 << 24):
+                pass
+
+
+def run_format(points: int, file_format: str, repeats: int, workers: int) -> dict:
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.job import run_job
+    from furnace_wall.pipeline.runner import Runner
+
+    out = simulated(points, file_format)
+    cfg = load_job(str(out / "job.toml"), env={})
+    cfg = dataclasses.replace(cfg, store=str(WORK / f"bench-e57-{file_format}.zarr"),
+                              methods=METHODS)
+    files = [Path(s) for s in cfg.scans]
+    warm(files)
+    ingest_t, total_t = [], []
+    stats: dict = {}
+    with Runner(None, workers=workers) as runner:
+        for _ in range(repeats):
+            clear_store(cfg.store)
+            s = run_job(cfg, runner, force=True, until="sections")
+            ingest_t.append(s.times_s["ingest"])
+            clear_store(cfg.store)
+            t0 = time.perf_counter()
+            s = run_job(cfg, runner, force=True)
+            total_t.append(time.perf_counter() - t0)
+            stats = s.stats
+        rss = worker_peak_rss_mb(runner.client)
+    grid = int(stats["grid_points"])
+    row = {
+        "format": file_format, "files": len(files), "grid_points": grid,
+        "file_mb": round(sum(f.stat().st_size for f in files) / 1e6, 1), "workers": workers,
+        "ingest_s_median": round(median(ingest_t), 3),
+        "ingest_points_per_s_per_core": round(grid / median(ingest_t) / workers),
+        "run_s_median": round(median(total_t), 3),
+        "run_points_per_s_per_core": round(grid / median(total_t) / workers),
+        "peak_rss_mb_per_worker": rss, "repeats": repeats,
+    }
+    print(row, file=sys.stderr)
+    return row
+
+
+#: functions of the E57 ingest task the profile reports, by what they stand for
+PROFILED = {
+    "libE57 decoding (CompressedVectorReader.read)": "method 'read' of 'pye57.libe57",
+    "grid cells of the records (_cells)": "ingest_e57.py:.*\\(_cells\\)",
+    "scatter kernel (scatter_records)": "gridscatter.py:.*\\(scatter_records\\)",
+    "Zarr writes of points (write_points)": "store.py:.*\\(write_points\\)",
+    "sections tiles (read back + slice + stage)": "sections.py:.*\\(stage_tile\\)",
+    "read back for the tiles (read_point_offsets)": "store.py:.*\\(read_point_offsets\\)",
+}
+
+
+def profile_e57_scan(points: int) -> dict:
+    """One E57 scan's ingest task in this process under cProfile: seconds by part."""
+    import re
+
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.job import open_or_create
+    from furnace_wall.pipeline.stages import ingest as ingest_stage
+    from furnace_wall.pipeline.stages.ingest_e57 import E57Job, index_e57, ingest_e57_scan
+    from furnace_wall.pipeline.stages.sections import sections_origin
+    from furnace_wall.storage.e57 import BLOCK_RECORDS
+
+    out = simulated(points, "e57")
+    cfg = load_job(str(out / "job.toml"), env={})
+    cfg = dataclasses.replace(cfg, store=str(WORK / "bench-e57-profile.zarr"),
+                              scans=cfg.scans[:1])
+    clear_store(cfg.store)
+    store, _ = open_or_create(cfg, force=True)
+    (h,) = index_e57(cfg.scans[0])
+    plan = ingest_stage.ScanPlan(0, ingest_stage.regroup(h, cfg.ingest.chunk_points))
+    ingest_stage.create_point_arrays(store, [plan])
+    slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
+    job = E57Job(0, plan.header, min(BLOCK_RECORDS, max(1 << 16, cfg.ingest.chunk_points)),
+                 sections_origin(store))
+    ingest_e57_scan(job, store.url, slicing)  # numba kernels loaded before the clock
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    ingest_e57_scan(job, store.url, slicing)
+    prof.disable()
+    wall = time.perf_counter() - t0
+    st = pstats.Stats(prof)
+    parts = {}
+    for label, pattern in PROFILED.items():
+        rx = re.compile(pattern)
+        parts[label] = round(sum(v[3] for k, v in st.stats.items()  # type: ignore[attr-defined]
+                                 if rx.search(f"{k[0]}:{k[1]}({k[2]})")), 3)
+    clear_store(cfg.store)
+    cells = h.columns * h.rows
+    return {"scan_grid_points": cells, "task_s": round(wall, 3),
+            "task_points_per_s_1_core": round(cells / wall), "seconds_by_part": parts}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", type=float, default=60, help="millions of points")
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    args = ap.parse_args()
+    points = int(args.points * 1_000_000)
+    rows = [run_format(points, f, args.repeats, args.workers) for f in FORMATS]
+    prof = profile_e57_scan(points)
+    print(prof, file=sys.stderr)
+    by = {r["format"]: r for r in rows}
+    write_results("e57", {
+        "benchmark": "ptx vs structured e57: ingest and whole run", "machine": machine(),
+        "points": points, "runs": rows, "e57_scan_profile": prof,
+        "e57_over_ptx_ingest_per_core": round(by["e57"]["ingest_points_per_s_per_core"]
+                                              / by["ptx"]["ingest_points_per_s_per_core"], 2),
+        "e57_over_ptx_run_per_core": round(by["e57"]["run_points_per_s_per_core"]
+                                           / by["ptx"]["run_points_per_s_per_core"], 2),
+    })
+
+
+if __name__ == "__main__":
+    main()

@@ -4,7 +4,8 @@
 
 For each format: the ingest stage (with the slicing it does while the points are in memory) and
 the whole job (every stage, methods nominal and robust), points per second per core (median of
-the repeats), the peak RSS of every Dask worker; then a profile of one E57 scan's ingest task
+the repeats), the peak RSS of every Dask worker; scan 0 ingested on one core in this process,
+PTX and E57 in turn (the fairest comparison on a machine shared with other work); a profile of one E57 scan's ingest task
 in this process (where its time goes: libE57's decoding, the conversion to grid cells, the
 scatter kernel, the Zarr writes, the sections tiles). Results go to
 ``benchmarks/results/e57.json``.
@@ -65,6 +66,9 @@ def run_format(points: int, file_format: str, repeats: int, workers: int) -> dic
     ingest_t, total_t = [], []
     stats: dict = {}
     with Runner(None, workers=workers) as runner:
+        # the workers load the numba kernels and libE57 once, untimed, as a long job does
+        clear_store(cfg.store)
+        run_job(cfg, runner, force=True, until="sections")
         for _ in range(repeats):
             clear_store(cfg.store)
             s = run_job(cfg, runner, force=True, until="sections")
@@ -91,7 +95,7 @@ def run_format(points: int, file_format: str, repeats: int, workers: int) -> dic
 
 #: functions of the E57 ingest task the profile reports, by what they stand for
 PROFILED = {
-    "libE57 decoding (CompressedVectorReader.read)": "method 'read' of 'pye57.libe57",
+    "libE57 decoding (CompressedVectorReader.read)": "pye57\\.libe57\\.read",
     "grid cells of the records (_cells)": "ingest_e57.py:.*\\(_cells\\)",
     "scatter kernel (scatter_records)": "gridscatter.py:.*\\(scatter_records\\)",
     "Zarr writes of points (write_points)": "store.py:.*\\(write_points\\)",
@@ -142,6 +146,56 @@ def profile_e57_scan(points: int) -> dict:
             "task_points_per_s_1_core": round(cells / wall), "seconds_by_part": parts}
 
 
+def one_core_pair(points: int, repeats: int = 5) -> dict:
+    """Scan 0 of the furnace ingested in this process, PTX and E57 in turn (``repeats`` times,
+    interleaved, best kept: on a machine shared with other work the best is the least
+    disturbed): index (PTX: its newline pass; E57: its metadata) and ingest tasks with their
+    slicing, grid points per second on one core."""
+    from furnace_wall.pipeline.config import load_job
+    from furnace_wall.pipeline.job import open_or_create
+    from furnace_wall.pipeline.stages import ingest as ingest_stage
+    from furnace_wall.pipeline.stages.ingest_e57 import E57Job, index_e57, ingest_e57_scan
+    from furnace_wall.pipeline.stages.sections import sections_origin
+    from furnace_wall.storage.e57 import BLOCK_RECORDS
+    from furnace_wall.storage.ptx import index_ptx
+
+    best: dict[str, list[float]] = {"ptx": [], "e57": []}
+    cells = 0
+    for rep in range(repeats + 1):  # the first round loads the kernels, untimed
+        for fmt in FORMATS:
+            cfg = load_job(str(simulated(points, fmt) / "job.toml"), env={})
+            cfg = dataclasses.replace(cfg, store=str(WORK / f"bench-e57-one-{fmt}.zarr"),
+                                      scans=cfg.scans[:1])
+            clear_store(cfg.store)
+            store, _ = open_or_create(cfg, force=True)
+            slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
+            t0 = time.perf_counter()
+            if fmt == "ptx":
+                (h,) = index_ptx(cfg.scans[0], 1)
+            else:
+                (h,) = index_e57(cfg.scans[0])
+            t_index = time.perf_counter() - t0
+            plan = ingest_stage.ScanPlan(0, ingest_stage.regroup(h, cfg.ingest.chunk_points))
+            ingest_stage.create_point_arrays(store, [plan])
+            origin = sections_origin(store)
+            t0 = time.perf_counter()
+            if fmt == "ptx":
+                for j in ingest_stage.chunk_jobs(plan, h, origin):
+                    ingest_stage.ingest_chunk(j, store.url, slicing)
+            else:
+                ingest_e57_scan(E57Job(0, plan.header, min(BLOCK_RECORDS, max(
+                    1 << 16, cfg.ingest.chunk_points)), origin), store.url, slicing)
+            t_ingest = time.perf_counter() - t0
+            cells = h.columns * h.rows
+            clear_store(cfg.store)
+            if rep:
+                best[fmt].append(t_index + t_ingest)
+    out = {f"{f}_points_per_s_1_core": round(cells / min(best[f])) for f in FORMATS}
+    out["scan_grid_points"] = cells
+    out["e57_over_ptx"] = round(min(best["ptx"]) / min(best["e57"]), 2)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=float, default=60, help="millions of points")
@@ -152,10 +206,12 @@ def main() -> None:
     rows = [run_format(points, f, args.repeats, args.workers) for f in FORMATS]
     prof = profile_e57_scan(points)
     print(prof, file=sys.stderr)
+    pair = one_core_pair(points)
+    print(pair, file=sys.stderr)
     by = {r["format"]: r for r in rows}
     write_results("e57", {
         "benchmark": "ptx vs structured e57: ingest and whole run", "machine": machine(),
-        "points": points, "runs": rows, "e57_scan_profile": prof,
+        "points": points, "runs": rows, "e57_scan_profile": prof, "one_core_scan_0": pair,
         "e57_over_ptx_ingest_per_core": round(by["e57"]["ingest_points_per_s_per_core"]
                                               / by["ptx"]["ingest_points_per_s_per_core"], 2),
         "e57_over_ptx_run_per_core": round(by["e57"]["run_points_per_s_per_core"]

@@ -297,14 +297,27 @@ def ingest_e57_scan(job: E57Job, store_url: str, slicing: object | None) -> list
         inten = _intensity(scan, block, n)
         rgb = _rgb(scan, block)
         ids = np.where(keep, col // h.chunk_columns, -1)
-        for chunk in np.unique(ids[ids >= 0]):
+        coords = tuple(block[f] for f in scan.coordinate_fields)
+        col = np.where(keep, col, -1)
+        if n > 1 and np.any(ids[1:] < ids[:-1]):
+            # records out of column order: each chunk's records together, in file order (the
+            # first record of a cell is kept), so each chunk is visited once a block
+            order = np.argsort(ids, kind="stable")
+            ids, col, row, invalid, inten = (a[order] for a in (ids, col, row, invalid, inten))
+            coords = tuple(a[order] for a in coords)
+            rgb = None if rgb is None else rgb[order]
+        chunk_ids, starts = np.unique(ids, return_index=True)
+        ends = np.append(starts[1:], n)
+        for chunk, a, b in zip(chunk_ids, starts, ends, strict=True):
+            if chunk < 0:
+                continue
             xyz_o, int_o, rgb_o = chunks.get(int(chunk))
             counts = scatter_records(
-                tuple(block[f] for f in scan.coordinate_fields), spherical=scan.spherical,
-                invalid=invalid, intensity=inten, rgb=rgb, column=np.where(keep, col, -1),
-                row=row, matrix=m, origin=origin,
-                c0=h.chunk_columns_range(int(chunk))[0], xyz_out=xyz_o, intensity_out=int_o,
-                rgb_out=rgb_o)
+                tuple(v[a:b] for v in coords), spherical=scan.spherical,
+                invalid=invalid[a:b], intensity=inten[a:b],
+                rgb=None if rgb is None else rgb[a:b], column=col[a:b], row=row[a:b],
+                matrix=m, origin=origin, c0=h.chunk_columns_range(int(chunk))[0],
+                xyz_out=xyz_o, intensity_out=int_o, rgb_out=rgb_o)
             collisions += counts.collisions
     chunks.close()
     if scan.structured and dropped:

@@ -23,6 +23,7 @@ import fsspec
 
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.runner import Finishing, Runner
+from furnace_wall.storage.consolidated import consolidate
 from furnace_wall.storage.errors import FurnaceError, StoreError
 from furnace_wall.storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exists
 
@@ -193,6 +194,7 @@ def run_job(
         _stop_warm_up(warm)
         raise
     store.set_attrs(content_version=uuid.uuid4().hex[:12])
+    consolidate(store.url)  # after the root's last attribute write, resumed runs too
     summary.stats["dask_tasks"] = runner.tasks
     return summary
 
@@ -228,6 +230,8 @@ _DONE = _Done()
 def _complete(store: FurnaceStore, summary: JobSummary, stage: str, info: dict[str, Any]) -> None:
     store.mark_complete(stage, info)
     store.clear_ledger(stage)
+    # the last write of the stage, so outside readers see what it finished
+    consolidate(store.url)
     summary.stats.update(info)
 
 

@@ -248,7 +248,9 @@ class FurnaceStore:
         if not store_exists(url):
             raise StoreError(f"{url}: no furnace store there")
         try:
-            group = zarr.open_group(str(url), mode=mode, zarr_format=3)
+            # not through the consolidated metadata: it is the view of the last finished stage,
+            # and a running one creates nodes after it (furnace_wall.storage.consolidated)
+            group = zarr.open_group(str(url), mode=mode, zarr_format=3, use_consolidated=False)
         except Exception as exc:  # a corrupt zarr.json, a permission problem
             raise StoreError(f"{url}: cannot open the store: {exc}") from exc
         if "format_version" not in group.attrs:

@@ -293,6 +293,7 @@ def evaluate(
 class TableFormat(StrEnum):
     csv = "csv"
     json = "json"
+    parquet = "parquet"
 
 
 @app.command()
@@ -301,10 +302,14 @@ def regions(
     method: Annotated[str, typer.Option("--method", "-m", help="Reference method.")] = "nominal",
     min_depth: Annotated[float | None, typer.Option(
         "--min-depth", help="Depth threshold, metres (default: the stored table's, 0.05).")] = None,
-    fmt: Annotated[TableFormat, typer.Option("--format", help="csv or json.")] = TableFormat.csv,
+    fmt: Annotated[TableFormat, typer.Option(
+        "--format", help="csv, json (records) or parquet.")] = TableFormat.csv,
+    output: Annotated[Path | None, typer.Option(
+        "--output", "-o", help="Write here instead of standard output.")] = None,
     scheduler: SchedulerOpt = None, workers: WorkersOpt = None,
 ) -> None:
-    """Deterioration regions: area, depths, volume, centroid and box of each, as CSV or JSON."""
+    """Deterioration regions: area, depths, volume, centroid and box of each, as CSV, JSON
+    records or Parquet (one row a region, the columns of the store's regions table)."""
     from furnace_wall.pipeline.stages.regions import (
         compute_regions,
         format_regions,
@@ -326,9 +331,18 @@ def regions(
             raise typer.BadParameter("--min-depth must be > 0")
         with _runner(scheduler or "threads", None, workers, None) as runner:
             table = compute_regions(st, method, runner, min_depth if min_depth else 0.05)
-    sys.stdout.write(format_regions(table, fmt.value))
-    if not format_regions(table, fmt.value).endswith("\n"):
-        sys.stdout.write("\n")
+    if fmt is TableFormat.parquet:
+        from furnace_wall.storage.tables import regions_parquet
+
+        data = regions_parquet(table)
+    else:
+        text = format_regions(table, fmt.value)
+        data = (text if text.endswith("\n") else text + "\n").encode()
+    if output is not None:
+        output.write_bytes(data)
+    else:
+        sys.stdout.buffer.write(data)
+        sys.stdout.buffer.flush()
 
 
 @app.command()

@@ -32,6 +32,7 @@ from furnace_wall.pipeline.runner import Runner
 from furnace_wall.storage import maps
 from furnace_wall.storage.errors import StoreError
 from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.storage.tables import REGION_COLUMNS, flat_region, write_region_table
 from furnace_wall.tasks.regions import (
     DEFAULT_GAP_M,
     DEFAULT_MIN_AREA_M2,
@@ -60,10 +61,9 @@ BAND_PIXELS = 40_000_000
 #: a 20 Mpx map; the halo adds 2 x 2 gap_px columns per band
 BANDS_PER_WORKER = 3
 
-#: columns of the CSV output, in order (``bbox`` is split into its four numbers)
-CSV_COLUMNS = ("id", "kind", "area_m2", "mean_depth_m", "max_depth_m", "volume_m3",
-               "centroid_theta_rad", "centroid_z_m", "theta_min_rad", "z_min_m",
-               "theta_max_rad", "z_max_m", "n_pixels", "n_filled")
+#: columns of the CSV and JSON outputs, in order (``bbox`` is split into its four numbers),
+#: those of the stored table (``furnace_wall.storage.tables.REGION_COLUMNS``)
+CSV_COLUMNS = tuple(c.name for c in REGION_COLUMNS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -194,6 +194,8 @@ def write_regions(store: FurnaceStore, method: str, regions: Sequence[Mapping[st
                   plan: RegionsPlan) -> None:
     """Write the table to ``regions/<method>`` (replacing what was there)."""
     g = store.root.require_group(f"regions/{method}", overwrite=True)
+    # the same records as a table of arrays along ``region``, for xarray and pandas
+    write_region_table(g, regions)
     g.attrs.update({
         "regions": [dict(r) for r in regions],
         "min_depth_m": plan.rule.min_depth_m,
@@ -256,9 +258,10 @@ def regions_settings(store: FurnaceStore, method: str) -> dict[str, Any]:
 
 def format_regions(regions: Sequence[Mapping[str, Any]], fmt: str) -> str:
     """The table as text: ``"csv"`` (a header row, ``bbox`` as four columns) or ``"json"``
-    (``{"regions": [...]}``)."""
+    (a list of records with the CSV's columns, which ``pandas.read_json(..., orient="records")``
+    reads as the table)."""
     if fmt == "json":
-        return json.dumps({"regions": [_finite(dict(r)) for r in regions]}, indent=2,
+        return json.dumps([_finite(flat_region(r)) for r in regions], indent=1,
                           allow_nan=False) + "\n"
     if fmt != "csv":
         raise ValueError(f"unknown format {fmt!r} (csv or json)")
@@ -266,8 +269,7 @@ def format_regions(regions: Sequence[Mapping[str, Any]], fmt: str) -> str:
     w = csv.writer(out, lineterminator="\n")
     w.writerow(CSV_COLUMNS)
     for r in regions:
-        t0, z0, t1, z1 = r["bbox"]
-        row = {**r, "theta_min_rad": t0, "z_min_m": z0, "theta_max_rad": t1, "z_max_m": z1}
+        row = flat_region(r)
         w.writerow([_cell(row.get(c)) for c in CSV_COLUMNS])
     return out.getvalue()
 

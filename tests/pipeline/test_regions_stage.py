@@ -155,7 +155,12 @@ def test_format_csv_and_json(store):
         assert [float(row[k]) for k in ("theta_min_rad", "z_min_m", "theta_max_rad",
                                         "z_max_m")] == reg["bbox"]
     data = json.loads(format_regions(table, "json"))
-    assert data == {"regions": table}
+    # records of the CSV's columns, bbox split
+    assert [tuple(r) for r in data] == [CSV_COLUMNS] * len(table)
+    assert [[r[k] for k in ("theta_min_rad", "z_min_m", "theta_max_rad", "z_max_m")]
+            for r in data] == [reg["bbox"] for reg in table]
+    assert [{k: v for k, v in r.items() if k in reg} for r, reg in zip(data, table, strict=True)] \
+        == [{k: v for k, v in reg.items() if k != "bbox"} for reg in table]
     with pytest.raises(ValueError, match="format"):
         format_regions(table, "xml")
 
@@ -165,3 +170,45 @@ def test_missing_table_and_map_raise_store_errors(store):
         regions_table(store, "nominal")
     with Runner("sync") as runner, pytest.raises(StoreError):
         compute_regions(store, "bspline", runner)
+
+
+def test_the_table_opens_in_xarray_and_pandas_along_region(store):
+    xr = pytest.importorskip("xarray")
+    pd = pytest.importorskip("pandas")
+    from furnace_wall.storage.consolidated import consolidate
+    from furnace_wall.storage.tables import REGION_COLUMNS, regions_parquet
+
+    with Runner("sync") as runner:
+        run_regions(config(store.url), store, runner)
+    consolidate(store.url)
+    table = regions_table(store, "nominal")
+    ds = xr.open_zarr(store.url, group="regions/nominal")
+    assert set(ds.sizes) == {"region"} and ds.sizes["region"] == len(table) == 3
+    assert ds["area_m2"].attrs["units"] == "m2" and ds["theta_min_rad"].attrs["units"] == "rad"
+    frame = ds.to_dataframe()
+    assert sorted(frame.columns) == sorted(CSV_COLUMNS)   # xarray lists them by name
+    frame = frame[list(CSV_COLUMNS)]
+    # the attribute records, bbox split into its columns
+    want = pd.DataFrame([{**{k: v for k, v in r.items() if k != "bbox"},
+                          **dict(zip(("theta_min_rad", "z_min_m", "theta_max_rad", "z_max_m"),
+                                     r["bbox"], strict=True))} for r in table])[list(CSV_COLUMNS)]
+    pd.testing.assert_frame_equal(frame.reset_index(drop=True), want, check_dtype=False)
+    records = pd.read_json(io.StringIO(format_regions(table, "json")), orient="records")
+    pd.testing.assert_frame_equal(records, want, check_dtype=False)
+    pytest.importorskip("pyarrow")
+    parquet = pd.read_parquet(io.BytesIO(regions_parquet(table)))
+    pd.testing.assert_frame_equal(parquet, want, check_dtype=False)
+    assert [c.name for c in REGION_COLUMNS] == list(parquet.columns)
+
+
+def test_an_empty_table_opens_with_no_rows(store, tmp_path):
+    xr = pytest.importorskip("xarray")
+    import zarr
+
+    from furnace_wall.storage.tables import write_region_table
+
+    g = zarr.open_group(str(tmp_path / "t.zarr"), mode="w")
+    write_region_table(g, [])
+    ds = xr.open_zarr(str(tmp_path / "t.zarr"), consolidated=False)
+    assert ds.sizes["region"] == 0
+    assert sorted(ds.data_vars) == sorted(CSV_COLUMNS)

@@ -80,3 +80,44 @@ def slice_grid_naive(
                 edge((c, j), (c + 1, j), (c - 1, j), (c + 2, j), c)
     return (np.array(pts, dtype=np.float64).reshape(-1, 3), np.array(planes, dtype=np.int64),
             np.array(columns, dtype=np.int32))
+
+
+# --------------------------------------------------------------------------------------------
+# furnace_wall.tasks.fill
+
+
+def fill_nearest_naive(values: np.ndarray, counts: np.ndarray, max_radius_px: int,
+                       neighbours: int) -> np.ndarray:
+    """The whole map filled by the definition, theta (columns) periodic: each measured pixel's
+    spacing from the sorted distances to every other measured pixel, each unmeasured pixel's
+    candidates compared one by one."""
+    n_z, n_t = values.shape
+    meas = [(i, j) for i in range(n_z) for j in range(n_t) if counts[i, j] > 0]
+
+    def d2(a: tuple[int, int], b: tuple[int, int]) -> int:
+        dj = abs(a[1] - b[1])
+        dj = min(dj, n_t - dj)
+        return (a[0] - b[0]) ** 2 + dj * dj
+
+    spacing = {}
+    for p in meas:
+        ds = sorted(d2(p, q) for q in meas if q != p)
+        kth = ds[neighbours - 1] if len(ds) >= neighbours else None
+        spacing[p] = kth if kth is not None and kth <= max_radius_px**2 else 0
+    out = np.where(counts > 0, values, np.nan).astype(np.float32)
+    for i in range(n_z):
+        for j in range(n_t):
+            if counts[i, j] > 0:
+                continue
+            best = None
+            for p in meas:
+                dd = d2((i, j), p)
+                if spacing[p] == 0 or dd > spacing[p]:
+                    continue
+                v = float(values[p]) + 0.0
+                key = (dd, abs(v), v)
+                if best is None or key < best:
+                    best = key
+            if best is not None:
+                out[i, j] = best[2]
+    return out

@@ -1,7 +1,9 @@
 """Difference-map pyramids in the store: ``maps/<method>`` as OME-Zarr 0.5 multiscales.
 
 Each level ``l`` is a group ``maps/<method>/<l>`` holding ``difference`` (float32 metres, NaN =
-not observed, dims ``("z", "theta")``, row 0 the lowest z) and the 1-D coordinates ``z``
+not observed, dims ``("z", "theta")``, row 0 the lowest z; at level 0 filled between the
+points, ``furnace_wall.tasks.fill``), at level 0 ``point_count`` (uint16 points per pixel, 0
+where the difference is filled or NaN) and the 1-D coordinates ``z``
 (metres along the axis, pixel centres) and ``theta`` (radians, pixel centres), so
 ``xarray.open_zarr(store, group="maps/<method>/<l>")`` works as it is. Level l + 1 halves level l
 (rounding up) until both sizes fit one 256 x 256 tile.
@@ -22,6 +24,8 @@ from furnace_wall.storage.store import FurnaceStore
 
 MAP_CHUNK = 512
 TILE = 256
+#: level 0's points per pixel (uint16, saturating), beside ``difference``
+COUNT_ARRAY = "point_count"
 
 #: the maps' codec: lz4 on the float32 bytes as they are. A map is about half NaN (pixels no
 #: point fell in), whose runs lz4 finds as repeats of 4 bytes; the byte shuffle of the other bulk
@@ -79,6 +83,14 @@ def create_map(
             attributes={"units": "m", "long_name": "difference along the reference normal",
                         "positive": "wearing (away from the axis)"},
         )
+        if lv.level == 0:
+            lg.create_array(
+                COUNT_ARRAY, shape=(lv.n_z, lv.n_theta), chunks=(chunk, chunk), dtype="u2",
+                fill_value=0, compressors=MAP_CODECS, dimension_names=("z", "theta"),
+                attributes={"units": "1", "long_name": "points measured in the pixel (0: its "
+                            "difference is filled from the nearest measured pixel, or NaN)",
+                            "valid_max": 65535},
+            )
         z = lg.create_array("z", shape=(lv.n_z,), chunks=(lv.n_z,), dtype="f8",
                             dimension_names=("z",), attributes={"units": "m"})
         z[:] = lv.z_centers()
@@ -147,6 +159,17 @@ def write_block(store: FurnaceStore, method: str, level: int, row0: int, col0: i
     # task)
     arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = np.asarray(block,
                                                                              dtype=np.float32)
+
+
+def write_counts(store: FurnaceStore, method: str, row0: int, col0: int,
+                 block: np.ndarray) -> None:
+    """Write a chunk-aligned block of level 0's point counts (uint16)."""
+    try:
+        arr = store.root[f"maps/{method}/0/{COUNT_ARRAY}"]
+    except KeyError as exc:
+        raise StoreError(f"{store.url}: no point counts in maps/{method}/0") from exc
+    arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = np.asarray(block,
+                                                                             dtype=np.uint16)
 
 
 def read_block(store: FurnaceStore, method: str, level: int, rows: slice,

@@ -7,9 +7,12 @@
    method's reference surface, NaN past the threshold (``furnace_wall.tasks.raster.kept_differences``): the
    pixels are shared by all methods; the driver creates the map arrays while these run;
 2. *band*: one task per band gathers that band's points from every staged tile, once for all
-   methods, keeps each method's difference of smallest magnitude per pixel, and writes the
-   band's chunks of level 0 and of every pyramid level at which the band still covers whole
-   chunks, for every method;
+   methods, keeps each method's difference of smallest magnitude per pixel and counts the
+   points per pixel, and stages the band (as columns);
+   *fill*: one task per band fills the pixels between the points from its band and the edge
+   columns of its neighbours (``furnace_wall.tasks.fill``: so the map does not depend on the
+   band width), and writes the band's chunks of level 0 (difference and ``point_count``) and
+   of every pyramid level at which the band still covers whole chunks, for every method;
 3. *pyramid*: one task per method writes the remaining (small) levels from the last band level
    and the quicklook. Level 0 is complete before they start, so ``start_raster`` returns them
    running and the job starts the regions stage beside them. The staged tiles are deleted
@@ -34,6 +37,7 @@ from furnace_wall.pipeline.runner import Pending, Runner
 from furnace_wall.storage import maps
 from furnace_wall.storage.quicklook import quicklook_png
 from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.tasks.fill import count_points, fill_halo, fill_nearest
 from furnace_wall.tasks.frame import AxisFrame
 from furnace_wall.tasks.profile import profile_radius, segments_from_dicts
 from furnace_wall.tasks.pyramid import downsample2, pyramid_shapes
@@ -54,7 +58,7 @@ from furnace_wall.tasks.surfaces import surface_class
 STAGE = "raster"
 #: how the staged pixels index a band (``furnace_wall.tasks.raster.band_order``): a resumed stage reuses
 #: staged tiles of this layout only
-PIXEL_LAYOUT = f"strips-{STRIP}"
+PIXEL_LAYOUT = f"strips-{STRIP}-filled"
 QUICKLOOK_WIDTH = 2000
 QUICKLOOK_MIN_WIDTH = 500
 
@@ -179,26 +183,85 @@ def bin_tile(job: BinJob, store_url: str, references: dict[str, dict[str, Any]],
 def band_task(b: int, store_url: str, methods: list[str], plan: RasterPlan, keys: list[str],
               starts: list[int], counts: list[int]) -> dict[str, int]:
     """Rasterise band ``b`` of every method from the staged tiles (each tile's pixels read once)
-    and write its chunks of levels 0..band_levels; returns the points stored per method."""
+    and stage its unfilled block and point counts for the fill tasks (``fill_task``); returns
+    the points stored per method."""
     store = FurnaceStore.open(store_url, mode="r+")
     col0 = b * plan.band_cols
     width = min(plan.band_cols, plan.grid.n_theta - col0)
     blocks = {m: band_strips(plan.grid.n_z, width) for m in methods}
+    tallies = {m: np.zeros(blocks[m].shape, dtype=np.uint16) for m in methods}
     stored = dict.fromkeys(methods, 0)
     names = ["pixel", *(_diff_name(m) for m in methods)]
     for key, start, n in zip(keys, starts, counts, strict=True):
         pts = store.read_staged(key, names, start, start + n)
         for m in methods:
             stored[m] += rasterize_pixels_min_abs(pts["pixel"], pts[_diff_name(m)], blocks[m])
+            count_points(pts["pixel"], pts[_diff_name(m)], tallies[m])
         del pts
+    staged: dict[str, np.ndarray] = {}
     for m in methods:
-        block = strips_to_block(blocks.pop(m), width)
+        staged[_diff_name(m)] = _strips_to_columns(blocks.pop(m), width)
+        staged[_count_name(m)] = _strips_to_columns(tallies.pop(m), width)
+    store.write_staged(_band_key(b), staged, np.array([width], dtype=np.int64))
+    store.mark_task_done(STAGE, f"band-{b}", stored)
+    return stored
+
+
+def _band_key(b: int) -> str:
+    return f"raster/band-{b}"
+
+
+def _count_name(method: str) -> str:
+    return f"count-{method}"
+
+
+def _strips_to_columns(strips: np.ndarray, width: int) -> np.ndarray:
+    """A band in strips (``band_strips``) as (width, n_z), one map column a row: the fill
+    tasks read a neighbour's edge columns as a range of rows."""
+    n_strips, n_z, strip = strips.shape
+    return np.ascontiguousarray(strips.transpose(0, 2, 1).reshape(n_strips * strip, n_z)[:width])
+
+
+def _read_columns(store: FurnaceStore, plan: RasterPlan, cols: np.ndarray,
+                  names: list[str]) -> dict[str, np.ndarray]:
+    """Staged map columns ``cols`` (in order, any bands) as (n_z, len(cols)) blocks."""
+    out: dict[str, list[np.ndarray]] = {name: [] for name in names}
+    bands = cols // plan.band_cols
+    breaks = np.flatnonzero((np.diff(cols) != 1) | (np.diff(bands) != 0)) + 1
+    for a, e in zip(np.r_[0, breaks], np.r_[breaks, cols.size], strict=True):
+        bi = int(bands[a])
+        lo = int(cols[a]) - bi * plan.band_cols
+        got = store.read_staged(_band_key(bi), names, lo, lo + int(e - a))
+        for name in names:
+            out[name].append(got[name].T)
+    return {name: np.ascontiguousarray(np.concatenate(parts, axis=1))
+            for name, parts in out.items()}
+
+
+def fill_task(b: int, store_url: str, methods: list[str], plan: RasterPlan) -> dict[str, int]:
+    """Fill band ``b`` between its points from its staged block and ``fill_halo`` staged
+    columns of each neighbour (periodic in theta), and write its chunks of level 0 (difference
+    and point counts) and of levels 1..band_levels; returns the pixels with a value per
+    method."""
+    store = FurnaceStore.open(store_url, mode="r+")
+    col0 = b * plan.band_cols
+    width = min(plan.band_cols, plan.grid.n_theta - col0)
+    halo = fill_halo()
+    cols = np.arange(col0 - halo, col0 + width + halo, dtype=np.int64) % plan.grid.n_theta
+    observed: dict[str, int] = {}
+    for m in methods:
+        got = _read_columns(store, plan, cols, [_diff_name(m), _count_name(m)])
+        values, tally = got[_diff_name(m)], got[_count_name(m)]
+        block = fill_nearest(values, tally, halo=halo)
+        del values
         maps.write_block(store, m, 0, 0, col0, block)
+        maps.write_counts(store, m, 0, col0, tally[:, halo:halo + width])
+        observed[m] = int(np.isfinite(block).sum())
         for level in range(1, plan.band_levels + 1):
             block = downsample2(block)
             maps.write_block(store, m, level, 0, col0 >> level, block)
-    store.mark_task_done(STAGE, f"band-{b}", stored)
-    return stored
+    store.mark_task_done(STAGE, f"fill-{b}", observed)
+    return observed
 
 
 def pyramid_rest(store: FurnaceStore, method: str, plan: RasterPlan) -> None:
@@ -319,12 +382,20 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
         items.append((b, [jobs[t].key for t in has], [int(starts[t, b]) for t in has],
                       [int(counts[t, b]) for t in has]))
     stored = runner.map("map", _band_item, items, store.url, list(cfg.methods), plan)
+    # every band staged: each fill reads its neighbours' edges
+    fills = [b for b in range(plan.n_bands) if f"fill-{b}" not in done]
+    filled = runner.map("fill", fill_task, fills, store.url, list(cfg.methods), plan)
+    observed = dict.fromkeys(cfg.methods, 0)
+    for per_method in [*filled, *(v for k, v in done.items() if k.startswith("fill-"))]:
+        for method, n in per_method.items():
+            observed[method] += int(n)
     mapped = dict.fromkeys(cfg.methods, 0)
     for per_method in [*stored, *(v for k, v in done.items() if k.startswith("band-"))]:
         for method, n in per_method.items():
             mapped[method] += int(n)
     for method in cfg.methods:
         info[f"points_mapped_{method}"] = mapped[method]
+        info[f"pixels_observed_{method}"] = observed[method]
     pyramids = runner.submit("pyramid", finish_map, list(cfg.methods), store.url, plan)
     return info, Tail(pyramids, store)
 

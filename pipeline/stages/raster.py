@@ -51,7 +51,6 @@ from furnace_wall.tasks.raster import (
     pixel_from_spacing,
     plan_grid,
     rasterize_pixels_min_abs,
-    strips_to_block,
 )
 from furnace_wall.tasks.surfaces import surface_class
 

@@ -4,11 +4,11 @@
 
 For each format: the ingest stage (with the slicing it does while the points are in memory) and
 the whole job (every stage, methods nominal and robust), points per second per core (median of
-the repeats), the peak RSS of every Dask worker; scan 0 ingested on one core in this process,
-PTX and E57 in turn (the fairest comparison on a machine shared with other work); a profile of one E57 scan's ingest task
-in this process (where its time goes: libE57's decoding, the conversion to grid cells, the
-scatter kernel, the Zarr writes, the sections tiles). Results go to
-``benchmarks/results/e57.json``.
+the repeats), the peak RSS of every Dask worker; then scan 0 ingested on one core in this
+process, PTX and E57 in turn (the fairest comparison on a machine shared with other work); and
+a profile of one E57 scan's ingest task in this process (where its time goes: libE57's
+decoding, the conversion to grid cells, the scatter kernel, the Zarr writes, the sections
+tiles). Results go to ``benchmarks/results/e57.json``.
 """
 
 from __future__ import annotations
@@ -111,9 +111,13 @@ def profile_e57_scan(points: int) -> dict:
     from furnace_wall.pipeline.config import load_job
     from furnace_wall.pipeline.job import open_or_create
     from furnace_wall.pipeline.stages import ingest as ingest_stage
-    from furnace_wall.pipeline.stages.ingest_e57 import E57Job, index_e57, ingest_e57_scan
+    from furnace_wall.pipeline.stages.ingest_e57 import (
+        E57Job,
+        block_records,
+        index_e57,
+        ingest_e57_scan,
+    )
     from furnace_wall.pipeline.stages.sections import sections_origin
-    from furnace_wall.storage.e57 import BLOCK_RECORDS
 
     out = simulated(points, "e57")
     cfg = load_job(str(out / "job.toml"), env={})
@@ -125,8 +129,7 @@ def profile_e57_scan(points: int) -> dict:
     plan = ingest_stage.ScanPlan(0, ingest_stage.regroup(h, cfg.ingest.chunk_points))
     ingest_stage.create_point_arrays(store, [plan])
     slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
-    job = E57Job(0, plan.header, min(BLOCK_RECORDS, max(1 << 16, cfg.ingest.chunk_points)),
-                 sections_origin(store))
+    job = E57Job(0, plan.header, block_records(cfg.ingest.chunk_points), sections_origin(store))
     ingest_e57_scan(job, store.url, slicing)  # numba kernels loaded before the clock
     prof = cProfile.Profile()
     t0 = time.perf_counter()
@@ -154,9 +157,13 @@ def one_core_pair(points: int, repeats: int = 5) -> dict:
     from furnace_wall.pipeline.config import load_job
     from furnace_wall.pipeline.job import open_or_create
     from furnace_wall.pipeline.stages import ingest as ingest_stage
-    from furnace_wall.pipeline.stages.ingest_e57 import E57Job, index_e57, ingest_e57_scan
+    from furnace_wall.pipeline.stages.ingest_e57 import (
+        E57Job,
+        block_records,
+        index_e57,
+        ingest_e57_scan,
+    )
     from furnace_wall.pipeline.stages.sections import sections_origin
-    from furnace_wall.storage.e57 import BLOCK_RECORDS
     from furnace_wall.storage.ptx import index_ptx
 
     best: dict[str, list[float]] = {"ptx": [], "e57": []}
@@ -183,8 +190,8 @@ def one_core_pair(points: int, repeats: int = 5) -> dict:
                 for j in ingest_stage.chunk_jobs(plan, h, origin):
                     ingest_stage.ingest_chunk(j, store.url, slicing)
             else:
-                ingest_e57_scan(E57Job(0, plan.header, min(BLOCK_RECORDS, max(
-                    1 << 16, cfg.ingest.chunk_points)), origin), store.url, slicing)
+                ingest_e57_scan(E57Job(0, plan.header, block_records(cfg.ingest.chunk_points),
+                                       origin), store.url, slicing)
             t_ingest = time.perf_counter() - t0
             cells = h.columns * h.rows
             clear_store(cfg.store)

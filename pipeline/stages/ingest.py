@@ -45,12 +45,13 @@ from furnace_wall.pipeline.runner import Runner
 from furnace_wall.pipeline.stages.ingest_e57 import (
     E57Job,
     E57ScanHeader,
+    block_records,
     index_e57,
     ingest_e57_scan,
 )
 from furnace_wall.pipeline.stages.sections import TileJob, sections_origin, stage_tile
 from furnace_wall.storage import ptx
-from furnace_wall.storage.e57 import BLOCK_RECORDS, is_e57
+from furnace_wall.storage.e57 import is_e57
 from furnace_wall.storage.errors import PTXFormatError
 from furnace_wall.storage.ptx import (
     FileProbe,
@@ -424,7 +425,7 @@ def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict
     # an E57 scan is one task (libE57 reads a scan front to back), results one a chunk;
     # started with the first E57 scan
     ingest_e57 = None
-    e57_block = min(BLOCK_RECORDS, max(1 << 16, cfg.ingest.chunk_points))
+    e57_block = block_records(cfg.ingest.chunk_points)
     try:
         per_file: dict[int, list[ScanHeader]] = {}
         plans: list[ScanPlan] = []

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from furnace_wall.pipeline.stages.sections import TileJob, stage_tile
-from furnace_wall.storage.e57 import E57Scan, read_blocks, read_e57_scans
+from furnace_wall.storage.e57 import BLOCK_RECORDS, E57Scan, read_blocks, read_e57_scans
 from furnace_wall.storage.errors import E57FormatError
 from furnace_wall.storage.ptx import ScanHeader
 from furnace_wall.storage.store import FurnaceStore, registration_origin
@@ -47,7 +47,7 @@ from furnace_wall.tasks.gridscatter import scatter_records
 from furnace_wall.tasks.pose import registration_matrix
 from furnace_wall.tasks.slicing import tile_block_range
 
-__all__ = ["E57Job", "E57ScanHeader", "index_e57", "ingest_e57_scan"]
+__all__ = ["E57Job", "E57ScanHeader", "block_records", "index_e57", "ingest_e57_scan"]
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +60,9 @@ MAX_CELLS_PER_POINT = 8.0
 #: share of an unstructured scan's points that may be dropped (off its grid, or a second
 #: point in a cell) before it is refused
 MAX_DROPPED = 0.01
-#: column chunks an ingest task keeps in memory at once
-OPEN_CHUNKS = 3
+#: column chunks an ingest task keeps in memory at once (records in column order need the
+#: chunk being filled and the next)
+OPEN_CHUNKS = 2
 #: intensity stored for points of a scan without intensity (PTX's value for "none")
 NO_INTENSITY = 0.5
 _WHAT_WORKS = ("export each station as its own scan with its pose (structured, with row and "
@@ -89,6 +90,14 @@ class E57Job:
 
     def keys(self) -> list[str]:
         return [f"s{self.k}-c{c}" for c in range(self.header.n_chunks)]
+
+
+def block_records(chunk_points: int) -> int:
+    """Records an ingest task reads at a time: a quarter of a chunk (its buffers, ~50 bytes a
+    record, stay below the chunk's own arrays), at least 64 Ki (libE57 reads 64 Ki-record
+    blocks 10 % slower than 1 Mi ones, smaller ones slower still), at most
+    :data:`furnace_wall.storage.e57.BLOCK_RECORDS`."""
+    return min(BLOCK_RECORDS, max(1 << 16, chunk_points // 4))
 
 
 def index_e57(path: str) -> list[E57ScanHeader]:

@@ -62,13 +62,14 @@ INDICES = ("columnIndex", "rowIndex")
 
 
 def is_e57(path: str) -> bool:
-    """Whether the file starts with the E57 signature (``ASTM-E57``); False for a file that
-    cannot be opened (the reader of its other format says why)."""
+    """Whether the file starts with the E57 signature (``ASTM-E57``); for a file whose bytes
+    cannot be read (missing, or a URL no fsspec backend opens), whether it is named ``.e57``,
+    so that the E57 reader says what is wrong with it."""
     try:
         with fsspec.open(path, "rb") as f:
             return f.read(len(E57_SIGNATURE)) == E57_SIGNATURE
-    except (OSError, ValueError):
-        return False
+    except (OSError, ValueError, ImportError):
+        return str(path).lower().endswith(".e57")
 
 
 def local_e57_path(path: str) -> str:

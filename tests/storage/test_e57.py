@@ -115,4 +115,10 @@ def test_a_url_is_refused_and_a_text_file_is_no_e57(tmp_path):
     text = tmp_path / "scan.ptx"
     text.write_text("3\n2\n")
     assert not is_e57(str(text))
-    assert not is_e57(str(tmp_path / "missing.e57"))
+    assert not is_e57(str(tmp_path / "missing.ptx"))
+    # bytes that cannot be read: the name decides, so the E57 reader reports the file
+    assert is_e57(str(tmp_path / "missing.e57"))
+    with pytest.raises(E57FormatError, match="not a readable E57 file"):
+        read_e57_scans(str(tmp_path / "missing.e57"))
+    with pytest.raises(E57FormatError, match="local paths only"):
+        read_e57_scans("nosuchprotocol://bucket/scan.e57")

@@ -225,3 +225,25 @@ def test_libe57_fixture_is_refused_with_one_line_and_no_store(tmp_path, name, fr
     assert fragment in lines[0]
     assert "Traceback" not in res.stderr
     assert not store.exists()
+
+
+def test_an_unstructured_scan_grids_alike_from_spherical_or_shuffled_records(tmp_path):
+    """The grid comes from the points' directions alone: record order and coordinate kind do
+    not change it, and it has the scanner's columns (the simulator's full turn)."""
+    sim = simulate("furnace", seed=4, scale=0.3, points=48_000)
+    scan = next(sim.scans())
+    m = np.asarray(scan.matrix)
+    pose = (tuple(matrix_quaternion(m[:3, :3].T)), tuple(m[3, :3]))
+    grids = []
+    for name, kw in (("cart", {}), ("sph", {"spherical": True}), ("shuf", {"shuffle_seed": 9})):
+        path = tmp_path / f"{name}.e57"
+        write_e57(str(path), [E57Write(scan.xyz, scan.intensity, *pose)], structured=False, **kw)
+        (h,) = ingest_e57.index_e57(str(path))
+        grids.append(h.grid)
+    first = grids[0]
+    assert first.columns == scan.xyz.shape[0]
+    assert first.rows <= scan.xyz.shape[1]
+    for g in grids[1:]:
+        assert (g.columns, g.rows) == (first.columns, first.rows)
+        assert abs(g.azimuth_step_rad - first.azimuth_step_rad) < 1e-9
+        assert abs(g.elevation0_rad - first.elevation0_rad) < 1e-6

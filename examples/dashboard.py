@@ -29,7 +29,8 @@ REPAIR_DEPTH_M = 0.05
 def open_map(store: str, method: str, max_columns: int = 2000) -> xr.Dataset:
     """The finest pyramid level of ``maps/<method>`` at most ``max_columns`` wide."""
     tree = xr.open_datatree(store, engine="zarr")
-    levels = sorted(tree["maps"][method].children, key=int)
+    # the levels are the groups named by numbers (beside them "labels", the regions' ids)
+    levels = sorted((k for k in tree["maps"][method].children if k.isdigit()), key=int)
     for level in levels:
         ds = tree["maps"][method][level].to_dataset()
         if ds.sizes["theta"] <= max_columns:

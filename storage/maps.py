@@ -175,3 +175,75 @@ def write_counts(store: FurnaceStore, method: str, row0: int, col0: int,
 def read_block(store: FurnaceStore, method: str, level: int, rows: slice,
                cols: slice) -> np.ndarray:
     return np.asarray(difference_array(store, method, level)[rows, cols])
+
+
+# ---------------------------------------------------------------------------- label images
+#: the OME-Zarr label image of the regions' ids beside each map (``maps/<method>/labels/``)
+LABELS = "regions"
+LABEL_ARRAY = "region_id"
+
+
+def label_chunks(level: int, chunk: int) -> tuple[int, int]:
+    """Chunk shape of label level ``level``: a band of whole level-0 chunk columns is whole
+    chunks at every level (level l takes every 2^l-th pixel)."""
+    return (chunk, max(1, chunk >> level))
+
+
+def create_labels(store: FurnaceStore, method: str, levels: Sequence[MapLevel], *,
+                  chunk: int, colours: dict[int, tuple[int, int, int, int]]) -> None:
+    """Create ``maps/<method>/labels/regions`` (OME-Zarr 0.5 ``labels`` and ``image-label``)
+    with the map's levels, int32 ids, 0 = no region; ``colours`` maps id -> RGBA.
+
+    Level l is the array ``<l>/region_id`` (every 2^l-th pixel of level 0), a group a level as
+    the map's ``<l>/difference``: arrays of one group with one dimension name of two sizes are
+    no xarray Dataset, so ``xarray.open_datatree`` of the store would fail on a group of
+    levels."""
+    g = store.root.require_group(f"maps/{method}/labels", overwrite=True)
+    g.attrs["ome"] = {"version": "0.5", "labels": [LABELS]}
+    lg = g.require_group(LABELS)
+    datasets = []
+    base = levels[0]
+    for lv in levels:
+        sub = lg.require_group(str(lv.level))
+        sub.create_array(LABEL_ARRAY, shape=(lv.n_z, lv.n_theta),
+                         chunks=label_chunks(lv.level, chunk), dtype="i4", fill_value=0,
+                         compressors=MAP_CODECS, dimension_names=("z", "theta"),
+                         attributes={"long_name": "region id (the regions/<method> table), "
+                                     "0 = none"})
+        # every 2^l-th pixel of level 0: its pixel centres are level 0's
+        datasets.append({
+            "path": f"{lv.level}/{LABEL_ARRAY}",
+            "coordinateTransformations": [
+                {"type": "scale", "scale": [lv.pixel_z_m, lv.pixel_theta_rad]},
+                {"type": "translation",
+                 "translation": [base.z_min_m + 0.5 * base.pixel_z_m,
+                                 0.5 * base.pixel_theta_rad]},
+            ],
+        })
+    lg.attrs["ome"] = {
+        "version": "0.5",
+        "multiscales": [{
+            "name": LABELS,
+            "axes": [{"name": "z", "type": "space", "unit": "meter"},
+                     {"name": "theta", "type": "space"}],
+            "datasets": datasets,
+            "type": "every 2^l-th pixel",
+        }],
+        "image-label": {
+            "version": "0.5",
+            "colors": [{"label-value": int(k), "rgba": [int(c) for c in v]}
+                       for k, v in sorted(colours.items())],
+            "source": {"image": "../../"},
+        },
+    }
+
+
+def write_labels(store: FurnaceStore, method: str, level: int, col0: int,
+                 block: np.ndarray) -> None:
+    """Write a full-height block of label level ``level`` from column ``col0`` (whole chunks,
+    ``label_chunks``)."""
+    try:
+        arr = store.root[f"maps/{method}/labels/{LABELS}/{level}/{LABEL_ARRAY}"]
+    except KeyError as exc:
+        raise StoreError(f"{store.url}: no label level {level} in maps/{method}") from exc
+    arr[:, col0:col0 + block.shape[1]] = np.asarray(block, dtype=np.int32)

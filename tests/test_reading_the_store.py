@@ -62,7 +62,9 @@ def test_a_map_level_opens_in_xarray(store):
 
 def test_the_whole_store_opens_as_a_datatree(store):
     tree = xr.open_datatree(store, engine="zarr")
-    levels = sorted(tree["maps"]["nominal"].children, key=int)
+    # the levels are the groups named by numbers ("labels" is the regions' label image)
+    levels = sorted((k for k in tree["maps"]["nominal"].children if k.isdigit()), key=int)
+    assert "regions" in tree["maps"]["nominal"]["labels"].children
     assert levels[0] == "0" and len(levels) >= 2
     for level in levels:
         ds = tree["maps"]["nominal"][level].to_dataset()
@@ -100,11 +102,29 @@ def test_furnace_regions_output_reads_in_pandas(store, fmt):
     pd.testing.assert_frame_equal(frame[list(want.columns)], want, check_dtype=False)
 
 
-def test_the_map_is_an_ome_zarr_image(store):
+def test_the_map_and_its_labels_are_ome_zarr(store):
     v05 = pytest.importorskip("ome_zarr_models.v05")
-    image = v05.Image.from_zarr(zarr.open_group(f"{store}/maps/robust", mode="r"))
-    paths = [d.path for d in image.ome_attributes.multiscales[0].datasets]
-    assert paths[0] == "0/difference"
+    from ome_zarr_models.v05.image import ImageAttrs
+
+    root = zarr.open_group(store, mode="r")
+    attrs = ImageAttrs.model_validate(root["maps/robust"].attrs["ome"])
+    assert attrs.multiscales[0].datasets[0].path == "0/difference"
+    # ome-zarr-models checks an image's labels at direct member paths only, not at a level
+    # group's array ("0/region_id", as the map's "0/difference"): the label image on its own
+    labels = v05.ImageLabel.from_zarr(root["maps/robust/labels/regions"])
+    assert labels.ome_attributes.image_label.source.image == "../../"
+    assert root["maps/robust/labels"].attrs["ome"]["labels"] == ["regions"]
+
+
+def test_the_label_image_in_xarray(store):
+    ids = xr.open_zarr(store, group="maps/robust/labels/regions/0")["region_id"]
+    assert ids.dims == ("z", "theta")
+    table = xr.open_zarr(store, group="regions/robust").to_dataframe().set_index("id")
+    found = pd.Series(ids.values.ravel()).value_counts()
+    found = found[found.index > 0]
+    assert sorted(found.index) == sorted(table.index)
+    np.testing.assert_array_equal(found.sort_index().values,
+                                  (table["n_pixels"] + table["n_filled"]).sort_index().values)
 
 
 def test_a_resumed_run_keeps_the_consolidated_metadata_true(store):

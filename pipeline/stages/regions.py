@@ -222,11 +222,17 @@ def run_regions(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str
     items = [(m, band) for m in cfg.methods for band in plans[m].bands]
     results = runner.map("regions", _band_item, items, store.url, plans, params)
     info: dict[str, Any] = {}
+    tables = {}
     for method in cfg.methods:
         mine = [r for (m, _b), r in zip(items, results, strict=True) if m == method]
         regions = _merge(mine, plans[method])
         write_regions(store, method, regions, plans[method])
         info[f"regions_{method}"] = len(regions)
+        tables[method] = regions
+    # the label images beside the maps, for OME-Zarr viewers (napari)
+    from furnace_wall.pipeline.stages.labels import run_labels
+
+    info.update(run_labels(store, runner, plans, tables))
     return info
 
 

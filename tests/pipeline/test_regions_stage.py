@@ -96,8 +96,10 @@ def test_plan_uses_whole_chunks(store):
 def test_run_regions_writes_the_table(store):
     with Runner("sync") as runner:
         info = run_regions(config(store.url), store, runner)
-    assert info == {"regions_nominal": 3}
+    assert info["regions_nominal"] == 3
     reopened = FurnaceStore.open(store.url)
+    assert info["labelled_pixels_nominal"] == sum(r["n_pixels"] + r["n_filled"]
+                                                  for r in regions_table(reopened, "nominal"))
     attrs = dict(reopened.root["regions/nominal"].attrs)
     assert attrs["min_depth_m"] == 0.05
     assert attrs["min_area_m2"] == 0.01
@@ -212,3 +214,27 @@ def test_an_empty_table_opens_with_no_rows(store, tmp_path):
     ds = xr.open_zarr(str(tmp_path / "t.zarr"), consolidated=False)
     assert ds.sizes["region"] == 0
     assert sorted(ds.data_vars) == sorted(CSV_COLUMNS)
+
+
+def test_the_label_image_beside_the_map(store):
+    import zarr
+
+    with Runner("sync") as runner:
+        run_regions(config(store.url), store, runner)
+    table = regions_table(store, "nominal")
+    root = zarr.open_group(store.url, mode="r")
+    lab = root["maps/nominal/labels"]
+    assert lab.attrs["ome"]["labels"] == ["regions"]
+    meta = lab["regions"].attrs["ome"]
+    assert meta["image-label"]["source"] == {"image": "../../"}
+    assert {c["label-value"] for c in meta["image-label"]["colors"]} == {r["id"] for r in table}
+    paths = [d["path"] for d in meta["multiscales"][0]["datasets"]]
+    level0 = np.asarray(lab["regions"][paths[0]][:])
+    for r in table:
+        assert int((level0 == r["id"]).sum()) == r["n_pixels"] + r["n_filled"]
+    for lv, path in enumerate(paths):
+        np.testing.assert_array_equal(lab["regions"][path][:], level0[::2**lv, ::2**lv])
+    v05 = pytest.importorskip("ome_zarr_models.v05")
+    # the label image alone (ome-zarr-models looks up a labels level as a direct member, not
+    # at a nested path such as the map's own "0/difference")
+    v05.ImageLabel.from_zarr(lab["regions"])

@@ -294,6 +294,7 @@ class TableFormat(StrEnum):
     csv = "csv"
     json = "json"
     parquet = "parquet"
+    geojson = "geojson"
 
 
 @app.command()
@@ -303,7 +304,8 @@ def regions(
     min_depth: Annotated[float | None, typer.Option(
         "--min-depth", help="Depth threshold, metres (default: the stored table's, 0.05).")] = None,
     fmt: Annotated[TableFormat, typer.Option(
-        "--format", help="csv, json (records) or parquet.")] = TableFormat.csv,
+        "--format", help="csv, json (records), parquet, or geojson (outlines in the map's "
+        "theta_rad, z_m).")] = TableFormat.csv,
     output: Annotated[Path | None, typer.Option(
         "--output", "-o", help="Write here instead of standard output.")] = None,
     scheduler: SchedulerOpt = None, workers: WorkersOpt = None,
@@ -324,7 +326,15 @@ def regions(
 
         raise StoreError(f"{store}: no map for method {method!r} (maps: {st.methods()})")
     stored = "regions" in st.root and method in st.root["regions"]
-    if stored and (min_depth is None or abs(min_depth - regions_settings(st, method)["min_depth_m"]) < 1e-12):
+    from_store = stored and (min_depth is None or abs(
+        min_depth - regions_settings(st, method)["min_depth_m"]) < 1e-12)
+    if fmt is TableFormat.geojson and not from_store:
+        from furnace_wall.storage.errors import StoreError
+
+        raise StoreError(f"{store}: outlines are traced from the stored regions' label image; "
+                         "there is none at this depth (leave out --min-depth, or run the "
+                         "regions stage)")
+    if from_store:
         table = regions_table(st, method)
     else:
         if min_depth is not None and not min_depth > 0:
@@ -335,6 +345,10 @@ def regions(
         from furnace_wall.storage.tables import regions_parquet
 
         data = regions_parquet(table)
+    elif fmt is TableFormat.geojson:
+        from furnace_wall.pipeline.outlines import regions_geojson
+
+        data = (json.dumps(regions_geojson(st, method, table), allow_nan=False) + "\n").encode()
     else:
         text = format_regions(table, fmt.value)
         data = (text if text.endswith("\n") else text + "\n").encode()

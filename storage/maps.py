@@ -247,3 +247,19 @@ def write_labels(store: FurnaceStore, method: str, level: int, col0: int,
     except KeyError as exc:
         raise StoreError(f"{store.url}: no label level {level} in maps/{method}") from exc
     arr[:, col0:col0 + block.shape[1]] = np.asarray(block, dtype=np.int32)
+
+
+def read_labels(store: FurnaceStore, method: str, rows: slice, cols: np.ndarray) -> np.ndarray:
+    """Level 0 of the label image at ``rows`` and the map columns ``cols`` (in order, runs of
+    consecutive columns read as blocks)."""
+    try:
+        arr = store.root[f"maps/{method}/labels/{LABELS}/0/{LABEL_ARRAY}"]
+    except KeyError as exc:
+        raise StoreError(f"{store.url}: no label image in maps/{method}") from exc
+    cols = np.asarray(cols, dtype=np.int64)
+    if cols.size == 0:
+        return np.zeros((rows.stop - rows.start, 0), dtype=np.int32)
+    breaks = np.flatnonzero(np.diff(cols) != 1) + 1
+    parts = [np.asarray(arr[rows, int(cols[a]):int(cols[e - 1]) + 1])
+             for a, e in zip(np.r_[0, breaks], np.r_[breaks, cols.size], strict=True)]
+    return np.concatenate(parts, axis=1)

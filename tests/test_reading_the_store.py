@@ -102,6 +102,14 @@ def test_furnace_regions_output_reads_in_pandas(store, fmt):
     pd.testing.assert_frame_equal(frame[list(want.columns)], want, check_dtype=False)
 
 
+def test_region_outlines_as_geojson(store):
+    doc = json.loads(furnace("regions", store, "--method", "robust", "--format", "geojson").stdout)
+    table = xr.open_zarr(store, group="regions/robust").to_dataframe()
+    assert [f["properties"]["id"] for f in doc["features"]] == list(table["id"])
+    for f in doc["features"]:
+        assert f["geometry"]["type"] in ("Polygon", "MultiPolygon")
+
+
 def test_the_map_and_its_labels_are_ome_zarr(store):
     v05 = pytest.importorskip("ome_zarr_models.v05")
     from ome_zarr_models.v05.image import ImageAttrs

@@ -238,3 +238,34 @@ def test_the_label_image_beside_the_map(store):
     # the label image alone (ome-zarr-models looks up a labels level as a direct member, not
     # at a nested path such as the map's own "0/difference")
     v05.ImageLabel.from_zarr(lab["regions"])
+
+
+def test_geojson_outlines_are_the_labelled_footprints(store):
+    from furnace_wall.pipeline.outlines import regions_geojson
+
+    with Runner("sync") as runner:
+        run_regions(config(store.url), store, runner)
+    table = regions_table(store, "nominal")
+    doc = json.loads(json.dumps(regions_geojson(store, "nominal", table), allow_nan=False))
+    assert doc["type"] == "FeatureCollection" and len(doc["features"]) == len(table)
+    dth = 2 * math.pi / N_THETA
+
+    def ring_area(ring):  # noqa: ANN001, ANN202
+        return 0.5 * sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(ring[:-1], ring[1:],
+                                                                          strict=True))
+
+    for f, r in zip(doc["features"], table, strict=True):
+        assert f["properties"]["id"] == r["id"] and f["properties"]["kind"] == r["kind"]
+        polys = ([f["geometry"]["coordinates"]] if f["geometry"]["type"] == "Polygon"
+                 else f["geometry"]["coordinates"])
+        area = sum(ring_area(ring) for poly in polys for ring in poly)
+        # the footprint's pixels, in radians x metres
+        assert area == pytest.approx((r["n_pixels"] + r["n_filled"]) * dth * PIXEL_Z_M,
+                                     rel=1e-9)
+        xs = [x for poly in polys for ring in poly for x, _y in ring]
+        ys = [y for poly in polys for ring in poly for _x, y in ring]
+        t0, z0, t1, z1 = r["bbox"]
+        assert min(ys) == pytest.approx(z0) and max(ys) == pytest.approx(z1)
+        assert min(xs) == pytest.approx(t0)
+        # a region across theta = 0 is unrolled past 2 pi
+        assert max(xs) == pytest.approx(t1 if t1 > t0 else t1 + 2 * math.pi)

@@ -1,8 +1,8 @@
 """What a plant dashboard does with a furnace store, with xarray, pandas and matplotlib only.
 
 Opens a method's difference map at the level that fits the picture, plots it unrolled
-(theta round the axis, z up it) with the regions past the repair depth boxed and numbered, and
-lists the five deepest regions::
+(theta round the axis, z up it) with the outlines of the regions past the repair depth (from
+the label image of their ids) and their numbers, and lists the five deepest regions::
 
     python examples/dashboard.py STORE.zarr --method robust --out wall.png
 
@@ -18,7 +18,6 @@ import matplotlib
 
 matplotlib.use("Agg")  # a file, no display
 
-import matplotlib.patches as mpatches  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 import xarray as xr  # noqa: E402
@@ -44,24 +43,19 @@ def deepest(regions: pd.DataFrame, n: int = 5) -> pd.DataFrame:
     return regions.nlargest(n, "max_depth_m")[cols].reset_index(drop=True)
 
 
-def plot(ds: xr.Dataset, regions: pd.DataFrame, title: str) -> plt.Figure:
+def plot(ds: xr.Dataset, ids: xr.DataArray, regions: pd.DataFrame, title: str) -> plt.Figure:
     fig, ax = plt.subplots(figsize=(12, 6), layout="constrained")
     # wearing (away from the axis) red, scaffolding blue, healthy wall green
     ds["difference"].plot.imshow(ax=ax, x="theta", y="z", cmap="turbo", vmin=-0.1, vmax=0.1,
                                  cbar_kwargs={"label": "difference (m), + = wearing"})
-    # the repair depth as a contour of the map itself
-    ds["difference"].fillna(0).pipe(abs).plot.contour(ax=ax, x="theta", y="z",
-                                                      levels=[REPAIR_DEPTH_M], colors="k",
-                                                      linewidths=0.6)
+    # each region's outline: the edge of its ids in the label image, at about the map's level
+    step = max(1, ids.sizes["theta"] // ds.sizes["theta"])
+    sub = ids[::step, ::step]
+    ax.contour(sub["theta"], sub["z"], sub.values > 0, levels=[0.5], colors="magenta",
+               linewidths=0.8)
     for r in regions.itertuples():
-        # a box crossing theta = 0 starts near 2 pi and ends near 0: draw its two parts
-        spans = ([(r.theta_min_rad, r.theta_max_rad)] if r.theta_min_rad <= r.theta_max_rad
-                 else [(r.theta_min_rad, float(ds.theta.max())), (0.0, r.theta_max_rad)])
-        for t0, t1 in spans:
-            ax.add_patch(mpatches.Rectangle((t0, r.z_min_m), t1 - t0, r.z_max_m - r.z_min_m,
-                                            fill=False, edgecolor="magenta", linewidth=1))
-        ax.annotate(str(r.id), (r.centroid_theta_rad, r.z_max_m), color="magenta",
-                    fontsize=8, ha="center", va="bottom")
+        ax.annotate(str(r.id), (r.centroid_theta_rad, r.centroid_z_m), color="magenta",
+                    fontsize=8, ha="center", va="center")
     ax.set_xlabel("theta (rad)")
     ax.set_ylabel("z (m along the axis)")
     ax.set_title(title)
@@ -77,8 +71,12 @@ def main(argv: list[str] | None = None) -> None:
 
     ds = open_map(args.store, args.method)
     regions = xr.open_zarr(args.store, group=f"regions/{args.method}").to_dataframe()
-    fig = plot(ds, regions, f"{args.method}: {len(regions)} regions past "
-                            f"{100 * REPAIR_DEPTH_M:.0f} cm")
+    # the label image has no coordinates of its own: level 0's are the map's level 0
+    level0 = xr.open_zarr(args.store, group=f"maps/{args.method}/0")
+    ids = xr.open_zarr(args.store, group=f"maps/{args.method}/labels/regions/0")["region_id"]
+    ids = ids.assign_coords(z=level0["z"], theta=level0["theta"])
+    fig = plot(ds, ids, regions, f"{args.method}: {len(regions)} regions past "
+                                 f"{100 * REPAIR_DEPTH_M:.0f} cm")
     fig.savefig(args.out, dpi=100)
     print(deepest(regions).to_string(index=False))
 

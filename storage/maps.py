@@ -172,6 +172,19 @@ def write_counts(store: FurnaceStore, method: str, row0: int, col0: int,
                                                                              dtype=np.uint16)
 
 
+def read_measured_block(store: FurnaceStore, method: str, rows: slice,
+                        cols: slice) -> np.ndarray:
+    """A block of level 0 with NaN where no point was measured (``point_count`` 0): the map
+    as rasterised, before it was filled between the points. A map written before point counts
+    existed is returned as it is."""
+    block = read_block(store, method, 0, rows, cols)
+    try:
+        counts = store.root[f"maps/{method}/0/{COUNT_ARRAY}"]
+    except KeyError:
+        return block
+    return np.where(np.asarray(counts[rows, cols]) > 0, block, np.float32(np.nan))
+
+
 def read_block(store: FurnaceStore, method: str, level: int, rows: slice,
                cols: slice) -> np.ndarray:
     return np.asarray(difference_array(store, method, level)[rows, cols])

@@ -132,9 +132,13 @@ def _column_runs(columns: np.ndarray) -> list[tuple[int, int]]:
 
 def read_band(store: FurnaceStore, method: str, c0: int, c1: int, halo: int,
               n_theta: int) -> np.ndarray:
-    """Level-0 columns [c0 - halo, c1 + halo) of the map, periodic in theta (float32 metres)."""
+    """Level-0 columns [c0 - halo, c1 + halo) of the map, periodic in theta (float32 metres),
+    NaN where no point was measured."""
     cols = halo_columns(c0, c1, halo, n_theta)
-    parts = [maps.read_block(store, method, 0, slice(None), slice(a, b))
+    # the measured pixels only: the region rules bridge and fill the gaps between points
+    # themselves, and the map's filled pixels (copies of their nearest point's) would read as
+    # healthy wall between a patch's sparse past-depth points and split it
+    parts = [maps.read_measured_block(store, method, slice(None), slice(a, b))
              for a, b in _column_runs(cols)]
     return np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
 

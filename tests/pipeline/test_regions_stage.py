@@ -66,6 +66,8 @@ def store(tmp_path):
     for r in range(0, N_Z, CHUNK):
         for c in range(0, N_THETA, CHUNK):
             maps.write_block(st, "nominal", 0, r, c, d[r:r + CHUNK, c:c + CHUNK])
+            # a point in every observed pixel, as the raster stage counts them
+            maps.write_counts(st, "nominal", r, c, np.isfinite(d[r:r + CHUNK, c:c + CHUNK]))
     st.write_reference("nominal", cylinder_surface().to_params())
     return st
 
@@ -269,3 +271,16 @@ def test_geojson_outlines_are_the_labelled_footprints(store):
         assert min(xs) == pytest.approx(t0)
         # a region across theta = 0 is unrolled past 2 pi
         assert max(xs) == pytest.approx(t1 if t1 > t0 else t1 + 2 * math.pi)
+
+
+def test_regions_are_of_the_measured_pixels_only(store):
+    # pixels of the map filled between the points (point_count 0) are not observations
+    filled = difference_map()
+    filled[70:80, 230:260] = 0.0                  # the hole, filled with healthy-looking wall
+    for c in range(0, N_THETA, CHUNK):
+        maps.write_block(store, "nominal", 0, 0, c, filled[0:CHUNK, c:c + CHUNK])
+    np.testing.assert_array_equal(read_band(store, "nominal", 0, 1300, 0, N_THETA),
+                                  difference_map())
+    with Runner("sync") as runner:
+        table = compute_regions(store, "nominal", runner)
+    assert next(r for r in table if r["centroid_z_m"] < 2.0)["n_filled"] == 300

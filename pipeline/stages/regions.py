@@ -132,9 +132,13 @@ def _column_runs(columns: np.ndarray) -> list[tuple[int, int]]:
 
 def read_band(store: FurnaceStore, method: str, c0: int, c1: int, halo: int,
               n_theta: int) -> np.ndarray:
-    """Level-0 columns [c0 - halo, c1 + halo) of the map, periodic in theta (float32 metres)."""
+    """Level-0 columns [c0 - halo, c1 + halo) of the map, periodic in theta (float32 metres),
+    NaN where no point was measured."""
     cols = halo_columns(c0, c1, halo, n_theta)
-    parts = [maps.read_block(store, method, 0, slice(None), slice(a, b))
+    # the measured pixels only: the region rules bridge and fill the gaps between points
+    # themselves, and the map's filled pixels (copies of their nearest point's) would read as
+    # healthy wall between a patch's sparse past-depth points and split it
+    parts = [maps.read_measured_block(store, method, slice(None), slice(a, b))
              for a, b in _column_runs(cols)]
     return np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
 
@@ -222,11 +226,17 @@ def run_regions(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str
     items = [(m, band) for m in cfg.methods for band in plans[m].bands]
     results = runner.map("regions", _band_item, items, store.url, plans, params)
     info: dict[str, Any] = {}
+    tables = {}
     for method in cfg.methods:
         mine = [r for (m, _b), r in zip(items, results, strict=True) if m == method]
         regions = _merge(mine, plans[method])
         write_regions(store, method, regions, plans[method])
         info[f"regions_{method}"] = len(regions)
+        tables[method] = regions
+    # the label images beside the maps, for OME-Zarr viewers (napari)
+    from furnace_wall.pipeline.stages.labels import run_labels
+
+    info.update(run_labels(store, runner, plans, tables))
     return info
 
 

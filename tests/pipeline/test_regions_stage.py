@@ -66,6 +66,8 @@ def store(tmp_path):
     for r in range(0, N_Z, CHUNK):
         for c in range(0, N_THETA, CHUNK):
             maps.write_block(st, "nominal", 0, r, c, d[r:r + CHUNK, c:c + CHUNK])
+            # a point in every observed pixel, as the raster stage counts them
+            maps.write_counts(st, "nominal", r, c, np.isfinite(d[r:r + CHUNK, c:c + CHUNK]))
     st.write_reference("nominal", cylinder_surface().to_params())
     return st
 
@@ -96,8 +98,10 @@ def test_plan_uses_whole_chunks(store):
 def test_run_regions_writes_the_table(store):
     with Runner("sync") as runner:
         info = run_regions(config(store.url), store, runner)
-    assert info == {"regions_nominal": 3}
+    assert info["regions_nominal"] == 3
     reopened = FurnaceStore.open(store.url)
+    assert info["labelled_pixels_nominal"] == sum(r["n_pixels"] + r["n_filled"]
+                                                  for r in regions_table(reopened, "nominal"))
     attrs = dict(reopened.root["regions/nominal"].attrs)
     assert attrs["min_depth_m"] == 0.05
     assert attrs["min_area_m2"] == 0.01
@@ -212,3 +216,71 @@ def test_an_empty_table_opens_with_no_rows(store, tmp_path):
     ds = xr.open_zarr(str(tmp_path / "t.zarr"), consolidated=False)
     assert ds.sizes["region"] == 0
     assert sorted(ds.data_vars) == sorted(CSV_COLUMNS)
+
+
+def test_the_label_image_beside_the_map(store):
+    import zarr
+
+    with Runner("sync") as runner:
+        run_regions(config(store.url), store, runner)
+    table = regions_table(store, "nominal")
+    root = zarr.open_group(store.url, mode="r")
+    lab = root["maps/nominal/labels"]
+    assert lab.attrs["ome"]["labels"] == ["regions"]
+    meta = lab["regions"].attrs["ome"]
+    assert meta["image-label"]["source"] == {"image": "../../"}
+    assert {c["label-value"] for c in meta["image-label"]["colors"]} == {r["id"] for r in table}
+    paths = [d["path"] for d in meta["multiscales"][0]["datasets"]]
+    level0 = np.asarray(lab["regions"][paths[0]][:])
+    for r in table:
+        assert int((level0 == r["id"]).sum()) == r["n_pixels"] + r["n_filled"]
+    for lv, path in enumerate(paths):
+        np.testing.assert_array_equal(lab["regions"][path][:], level0[::2**lv, ::2**lv])
+    v05 = pytest.importorskip("ome_zarr_models.v05")
+    # the label image alone (ome-zarr-models looks up a labels level as a direct member, not
+    # at a nested path such as the map's own "0/difference")
+    v05.ImageLabel.from_zarr(lab["regions"])
+
+
+def test_geojson_outlines_are_the_labelled_footprints(store):
+    from furnace_wall.pipeline.outlines import regions_geojson
+
+    with Runner("sync") as runner:
+        run_regions(config(store.url), store, runner)
+    table = regions_table(store, "nominal")
+    doc = json.loads(json.dumps(regions_geojson(store, "nominal", table), allow_nan=False))
+    assert doc["type"] == "FeatureCollection" and len(doc["features"]) == len(table)
+    dth = 2 * math.pi / N_THETA
+
+    def ring_area(ring):  # noqa: ANN001, ANN202
+        return 0.5 * sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(ring[:-1], ring[1:],
+                                                                          strict=True))
+
+    for f, r in zip(doc["features"], table, strict=True):
+        assert f["properties"]["id"] == r["id"] and f["properties"]["kind"] == r["kind"]
+        polys = ([f["geometry"]["coordinates"]] if f["geometry"]["type"] == "Polygon"
+                 else f["geometry"]["coordinates"])
+        area = sum(ring_area(ring) for poly in polys for ring in poly)
+        # the footprint's pixels, in radians x metres
+        assert area == pytest.approx((r["n_pixels"] + r["n_filled"]) * dth * PIXEL_Z_M,
+                                     rel=1e-9)
+        xs = [x for poly in polys for ring in poly for x, _y in ring]
+        ys = [y for poly in polys for ring in poly for _x, y in ring]
+        t0, z0, t1, z1 = r["bbox"]
+        assert min(ys) == pytest.approx(z0) and max(ys) == pytest.approx(z1)
+        assert min(xs) == pytest.approx(t0)
+        # a region across theta = 0 is unrolled past 2 pi
+        assert max(xs) == pytest.approx(t1 if t1 > t0 else t1 + 2 * math.pi)
+
+
+def test_regions_are_of_the_measured_pixels_only(store):
+    # pixels of the map filled between the points (point_count 0) are not observations
+    filled = difference_map()
+    filled[70:80, 230:260] = 0.0                  # the hole, filled with healthy-looking wall
+    for c in range(0, N_THETA, CHUNK):
+        maps.write_block(store, "nominal", 0, 0, c, filled[0:CHUNK, c:c + CHUNK])
+    np.testing.assert_array_equal(read_band(store, "nominal", 0, 1300, 0, N_THETA),
+                                  difference_map())
+    with Runner("sync") as runner:
+        table = compute_regions(store, "nominal", runner)
+    assert next(r for r in table if r["centroid_z_m"] < 2.0)["n_filled"] == 300

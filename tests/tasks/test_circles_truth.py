@@ -193,7 +193,9 @@ def test_ransac_and_least_squares_find_the_true_circle(name: str, seed: int) -> 
     assert abs(got_r - radius) <= SIGMAS * sd * 2.0  # the radius is twice as loose on an arc
 
 
-@pytest.mark.parametrize("seed", range(4))
+# twelve walls a kind: on a partial arc with a lump and an occluder, one wall in three or four
+# put a sector of a few junk points where the arc is missing, which the step must drop
+@pytest.mark.parametrize("seed", range(12))
 @pytest.mark.parametrize("name", list(WALLS))
 def test_sector_refinement_finds_the_true_circle(name: str, seed: int) -> None:
     """Sector refinement on: the centre is within the scatter of a circle through the true

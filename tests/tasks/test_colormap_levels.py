@@ -94,3 +94,12 @@ def test_the_palette_is_the_published_one() -> None:
     lut = lookup_table()
     for level, colour in zip((0, 64, 128, 192, 256), legend.values(), strict=True):
         assert tuple(int(c) for c in lut[level, :3]) == colour
+
+
+def test_vmax_is_keyword_only_and_the_map_may_be_named() -> None:
+    """The call the tile server and scripts make: ``colorize(diff_m=..., vmax_m=...)``; a
+    positional vmax (which reads as a second map) is refused."""
+    d = np.array([0.01, -0.02])
+    np.testing.assert_array_equal(colorize(diff_m=d, vmax_m=0.04), colorize(d, vmax_m=0.04))
+    with pytest.raises(TypeError):
+        colorize(d, 0.04)  # type: ignore[misc]

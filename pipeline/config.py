@@ -151,10 +151,10 @@ def _coerce(where: str, cls: type, table: dict[str, Any]) -> Any:
                 value = int(value)
             elif isinstance(default, float) or (default is None and value is not None):
                 value = float(value)
-                if not math.isfinite(value):
-                    raise ValueError
         except (TypeError, ValueError, OverflowError):
-            raise JobError(f"{where}: {key} = {value!r} is not a finite number") from None
+            raise JobError(f"{where}: {key} = {value!r} is not a number") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise JobError(f"{where}: {key} = {value!r} is not finite")
         kwargs[key] = value
     return cls(**kwargs)
 

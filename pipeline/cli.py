@@ -145,9 +145,11 @@ def ingest(
     workers: WorkersOpt = None,
 ) -> None:
     """Index and ingest PTX files and slice them into sections (no maps)."""
+    from furnace_wall.pipeline.inputs import check_job
     from furnace_wall.pipeline.job import run_job
 
     cfg = _config(scans, out, None)
+    check_job(cfg, force=force)  # before a cluster starts (run_job checks again)
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress) as runner:
         summary = run_job(cfg, runner, force=force, until="sections")
     _print_summary(summary, f"ingested into {cfg.store}")
@@ -164,9 +166,11 @@ def run(
     workers: WorkersOpt = None, performance_report: ReportOpt = None,
 ) -> None:
     """Run every stage: ingest, sections, fit, difference maps, regions."""
+    from furnace_wall.pipeline.inputs import check_job
     from furnace_wall.pipeline.job import run_job
 
     cfg = _config(inputs, out, methods)
+    check_job(cfg, force=force)  # before a cluster starts (run_job checks again)
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress,
                                           performance_report) as runner:
         if runner.dashboard_link:

@@ -349,7 +349,7 @@ def test_a_job_on_a_mutated_ptx_ingests_or_fails_leaving_no_store(tmp_path_facto
         run_job(cfg, sync_runner, until="ingest")
     except FurnaceError as exc:
         assert expect[0] == "error"
-        assert isinstance(exc, PTXFormatError) and _error(exc) == expect
+        assert isinstance(exc, PTXFormatError) and _error(exc) == expect  # noqa: PT017 - either outcome
         assert not (folder / "s.zarr").exists()
         return
     assert expect[0] == "ok", expect
@@ -411,7 +411,7 @@ def test_a_mutated_job_file_loads_or_names_the_file(tmp_path_factory, data):
     try:
         cfg = load_job(str(path), env={})
     except FurnaceError as exc:
-        assert str(exc).startswith(f"{path}"), exc
+        assert str(exc).startswith(f"{path}"), exc  # noqa: PT017
         return
     assert isinstance(cfg, JobConfig)
     floats = [v for t in (cfg.sections, cfg.circles, cfg.raster, cfg.surfaces, cfg.regions)
@@ -429,7 +429,7 @@ def test_a_mutated_manifest_loads_or_names_the_file(tmp_path_factory, data):
     try:
         m = load_manifest(str(path))
     except FurnaceError as exc:
-        assert str(exc).startswith(f"{path}"), exc
+        assert str(exc).startswith(f"{path}"), exc  # noqa: PT017
         return
     assert isinstance(m, Manifest) and m.items and m.concurrency >= 1
 
@@ -455,6 +455,6 @@ def test_a_mutated_truth_file_loads_or_names_the_file_and_where(tmp_path_factory
     try:
         truth = load_truth(str(path))
     except FurnaceError as exc:
-        assert str(exc).startswith(f"{path}"), exc
+        assert str(exc).startswith(f"{path}"), exc  # noqa: PT017
         return
     assert {"axis", "segments", "patches"} <= set(truth)

@@ -15,7 +15,7 @@ import pytest
 
 from furnace_wall.storage import ownership
 from furnace_wall.storage.errors import StoreError
-from furnace_wall.storage.ownership import MARKER, OutKind, check_out, out_kind, remove_owned
+from furnace_wall.storage.ownership import MARKER, OutKind, check_out, out_kind
 from furnace_wall.storage.store import FurnaceStore, remove_store
 
 

@@ -2,7 +2,9 @@
 
 Bad input exits with status 2 and one line on stderr (``error: WHERE: what``, WHERE the file
 and line, the store or the option); a full disk, a failed furnace of a batch or an internal error
-exit 1 with one line; ``--debug`` shows the traceback instead (docs/safety.md).
+exit 1 with one line; ``--debug`` shows the traceback instead (docs/safety.md). ``-v`` logs
+progress; ``-q`` prints only errors and each command's final summary line (no progress bars, no
+tables); ``--version`` prints the installed version.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from furnace_wall.storage.errors import FurnaceError, JobError, NoSpaceError
 
 app = typer.Typer(
     name="furnace",
-    help="Scaffolding and wearing maps of blast-furnace walls from laser scans (PTX).",
+    help="Scaffolding and wearing maps of blast-furnace walls from laser scans (PTX, E57).",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -34,7 +36,13 @@ app = typer.Typer(
 # tables stay readable when output goes to a file or a pipe (rich would assume 80 columns)
 console = Console(width=None if sys.stdout.isatty() else 120)
 err_console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
-STATE = {"debug": False}
+STATE = {"debug": False, "quiet": False}
+
+
+class ScanFormat(StrEnum):
+    ptx = "ptx"
+    e57 = "e57"
+    e57_unstructured = "e57-unstructured"
 
 
 class Preset(StrEnum):
@@ -57,20 +65,36 @@ ReportOpt = Annotated[str | None, typer.Option(
     help="Write Dask's HTML performance report to this file (needs the dashboard extra: bokeh).")]
 
 
+def _show_version(value: bool) -> None:
+    if value:
+        from furnace_wall.pipeline.version import package_version
+
+        console.print(f"furnace-wall {package_version()}", markup=False, highlight=False)
+        raise typer.Exit()
+
+
 @app.callback()
 def _main(
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress.")] = False,
+    quiet: Annotated[bool, typer.Option(
+        "--quiet", "-q", help="No progress bars or tables: only errors and the final summary line.")] = False,
+    version: Annotated[bool, typer.Option(
+        "--version", callback=_show_version, is_eager=True, help="Print the version and exit.")] = False,
 ) -> None:
+    if verbose and quiet:
+        raise typer.BadParameter("--verbose and --quiet exclude each other")
     STATE["debug"] = debug
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    STATE["quiet"] = quiet
+    level = logging.INFO if verbose else logging.ERROR if quiet else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
 
 
 def _progress(enabled: bool = True):  # noqa: ANN202
     from furnace_wall.pipeline.progress import StageProgress
 
-    return StageProgress(err_console, enabled=enabled and not os.environ.get("FURNACE_NO_PROGRESS"))
+    return StageProgress(err_console, enabled=enabled and not STATE["quiet"]
+                         and not os.environ.get("FURNACE_NO_PROGRESS"))
 
 
 def _runner(scheduler, scheduler_file, workers, progress, report=None):  # noqa: ANN001, ANN202
@@ -87,14 +111,20 @@ def simulate(
     seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
     scale: Annotated[float, typer.Option("--scale", help="Size of the furnace (1 = 23 m high).")] = 1.0,
     points: Annotated[int | None, typer.Option("--points", help="Total points over all scans.")] = None,
+    file_format: Annotated[ScanFormat, typer.Option(
+        "--format", help="Scan files: PTX, structured E57 or unstructured E57.")] = ScanFormat.ptx,
 ) -> None:
-    """Simulate a scanned furnace: PTX files, the truth (truth.json) and a job file."""
+    """Simulate a scanned furnace: PTX or E57 files, the truth (truth.json) and a job file."""
     from furnace_wall.pipeline.simulate import write_simulation
 
     t0 = time.perf_counter()
     with _progress() as progress:
         files = write_simulation(out, preset=preset.value, seed=seed, scale=scale, points=points,
-                                 progress=progress)
+                                 progress=progress, file_format=file_format.value)
+    if STATE["quiet"]:
+        console.print(f"wrote {len(files.scans)} scan(s), {files.points:,} points, to {files.out} "
+                      f"in {time.perf_counter() - t0:.1f} s", markup=False, highlight=False)
+        return
     console.print(f"wrote {len(files.scans)} scan(s), {files.points:,} points, in "
                   f"{time.perf_counter() - t0:.1f} s")
     console.print(f"  scans  {files.out / 'scans'}\n  truth  {files.truth}\n  job    {files.job}")
@@ -116,13 +146,32 @@ def _config(inputs: list[str], out: str | None, methods: str | None):  # noqa: A
             cfg = cfg.replace(methods=build_config(data, where="--methods").methods)
         return cfg.replace(**changes) if changes else cfg
     if not inputs:
-        raise typer.BadParameter("give a job file (.toml) or PTX files")
+        raise typer.BadParameter("give a job file (.toml) or scan files (PTX, E57)")
     if not out:
-        raise typer.BadParameter("--out STORE is required with PTX files")
+        raise typer.BadParameter("--out STORE is required with scan files")
     return config_from_scans(inputs, out, methods=methods.split(",") if methods else None)
 
 
+def summary_line(summary, title: str) -> str:  # noqa: ANN001
+    """One line for ``--quiet``: the title, the points, the regions per method and the time."""
+    parts = [title]
+    stats = summary.stats
+    if isinstance(stats.get("points"), int):
+        parts.append(f"{stats['points']:,} points")
+    regions = {k[len("regions_"):]: v for k, v in stats.items()
+               if k.startswith("regions_") and isinstance(v, int)}
+    if regions:
+        parts.append("regions " + ", ".join(f"{m} {n}" for m, n in regions.items()))
+    if summary.skipped:
+        parts.append("resumed " + "+".join(summary.skipped))
+    parts.append(f"{sum(summary.times_s.values()):.1f} s")
+    return ": ".join(parts[:2]) + "".join(f", {x}" for x in parts[2:])
+
+
 def _print_summary(summary, title: str) -> None:  # noqa: ANN001
+    if STATE["quiet"]:
+        console.print(summary_line(summary, title), markup=False, highlight=False, soft_wrap=True)
+        return
     table = Table(title=title, show_header=True, header_style="bold")
     table.add_column("what")
     table.add_column("value", justify="right")
@@ -138,13 +187,13 @@ def _print_summary(summary, title: str) -> None:  # noqa: ANN001
 
 @app.command()
 def ingest(
-    scans: Annotated[list[str], typer.Argument(help="PTX files, in job order.")],
+    scans: Annotated[list[str], typer.Argument(help="Scan files (PTX, E57), in job order.")],
     out: Annotated[str, typer.Option("--out", "-o", help="The furnace store to write.")],
     force: Annotated[bool, typer.Option("--force", help="Replace a store of another job.")] = False,
     scheduler: SchedulerOpt = None, scheduler_file: SchedulerFileOpt = None,
     workers: WorkersOpt = None,
 ) -> None:
-    """Index and ingest PTX files and slice them into sections (no maps)."""
+    """Index and ingest scan files (PTX, E57) and slice them into sections (no maps)."""
     from furnace_wall.pipeline.inputs import check_job
     from furnace_wall.pipeline.job import run_job
 
@@ -157,7 +206,7 @@ def ingest(
 
 @app.command()
 def run(
-    inputs: Annotated[list[str], typer.Argument(help="A job file (.toml) or PTX files.")],
+    inputs: Annotated[list[str], typer.Argument(help="A job file (.toml) or scan files (PTX, E57).")],
     out: Annotated[str | None, typer.Option("--out", "-o", help="The furnace store.")] = None,
     methods: Annotated[str | None, typer.Option(
         "--methods", help="Comma-separated: nominal,strips,bspline,robust.")] = None,
@@ -173,7 +222,7 @@ def run(
     check_job(cfg, force=force)  # before a cluster starts (run_job checks again)
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress,
                                           performance_report) as runner:
-        if runner.dashboard_link:
+        if runner.dashboard_link and not STATE["quiet"]:
             err_console.print(f"dashboard: {runner.dashboard_link}")
         summary = run_job(cfg, runner, force=force)
     _print_summary(summary, f"furnace store {cfg.store}")
@@ -201,7 +250,8 @@ def demo(
         with _runner(scheduler, None, workers, progress) as runner:
             summary = run_job(cfg, runner, force=True)
     _print_summary(summary, "demo: simulated furnace")
-    _demo_report(cfg, files)
+    if not STATE["quiet"]:
+        _demo_report(cfg, files)
 
 
 def _demo_report(cfg, files) -> None:  # noqa: ANN001
@@ -233,14 +283,14 @@ def batch(
     check_manifest(m)  # before the cluster starts: a batch that cannot finish well does not start
     bars = Progress(TextColumn("[bold]{task.fields[furnace]:<14}"), TextColumn("{task.description:<12}"),
                     BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err_console,
-                    disable=bool(os.environ.get("FURNACE_NO_PROGRESS")))
+                    disable=STATE["quiet"] or bool(os.environ.get("FURNACE_NO_PROGRESS")))
     rows = {item.name: bars.add_task("waiting", total=1, furnace=item.name) for item in m.items}
 
     def update(name: str, stage: str, done: int, total: int) -> None:
         bars.update(rows[name], description=stage, completed=done, total=max(total, 1))
 
     with bars, _runner(scheduler, scheduler_file, workers, None, performance_report) as runner:
-        if runner.dashboard_link:
+        if runner.dashboard_link and not STATE["quiet"]:
             err_console.print(f"dashboard: {runner.dashboard_link}")
         results = run_batch(m, runner, force=force, update=update)
     table = Table(title=f"batch {manifest}", header_style="bold")
@@ -251,10 +301,18 @@ def batch(
                       f"{r.points:,}" if r.points is not None else "-",
                       str(r.regions) if r.regions is not None else "-", f"{r.seconds:.1f} s",
                       r.error or "")
-    console.print(table)
-    if m.summary:
-        console.print(f"summary: {m.summary}")
     failed = [r for r in results if r.status != "ok"]
+    if STATE["quiet"]:
+        for r in failed:
+            err_console.print(f"error: {r.name}: {r.error}", markup=False, highlight=False,
+                              soft_wrap=True)
+        console.print(f"batch {manifest}: {len(results) - len(failed)} of {len(results)} ok"
+                      + (f", summary {m.summary}" if m.summary else ""), markup=False,
+                      highlight=False, soft_wrap=True)
+    else:
+        console.print(table)
+        if m.summary:
+            console.print(f"summary: {m.summary}")
     if failed:
         raise typer.Exit(1)
 
@@ -301,6 +359,7 @@ def evaluate(
 class TableFormat(StrEnum):
     csv = "csv"
     json = "json"
+    parquet = "parquet"
 
 
 @app.command()
@@ -309,10 +368,14 @@ def regions(
     method: Annotated[str, typer.Option("--method", "-m", help="Reference method.")] = "nominal",
     min_depth: Annotated[float | None, typer.Option(
         "--min-depth", help="Depth threshold, metres (default: the stored table's, 0.05).")] = None,
-    fmt: Annotated[TableFormat, typer.Option("--format", help="csv or json.")] = TableFormat.csv,
+    fmt: Annotated[TableFormat, typer.Option(
+        "--format", help="csv, json (records) or parquet.")] = TableFormat.csv,
+    output: Annotated[Path | None, typer.Option(
+        "--output", "-o", help="Write here instead of standard output.")] = None,
     scheduler: SchedulerOpt = None, workers: WorkersOpt = None,
 ) -> None:
-    """Deterioration regions: area, depths, volume, centroid and box of each, as CSV or JSON."""
+    """Deterioration regions: area, depths, volume, centroid and box of each, as CSV, JSON
+    records or Parquet (one row a region, the columns of the store's regions table)."""
     from furnace_wall.pipeline.stages.regions import (
         compute_regions,
         format_regions,
@@ -336,9 +399,18 @@ def regions(
     else:
         with _runner(scheduler or "threads", None, workers, None) as runner:
             table = compute_regions(st, method, runner, min_depth if min_depth else 0.05)
-    sys.stdout.write(format_regions(table, fmt.value))
-    if not format_regions(table, fmt.value).endswith("\n"):
-        sys.stdout.write("\n")
+    if fmt is TableFormat.parquet:
+        from furnace_wall.storage.tables import regions_parquet
+
+        data = regions_parquet(table)
+    else:
+        text = format_regions(table, fmt.value)
+        data = (text if text.endswith("\n") else text + "\n").encode()
+    if output is not None:
+        output.write_bytes(data)
+    else:
+        sys.stdout.buffer.write(data)
+        sys.stdout.buffer.flush()
 
 
 @app.command()
@@ -347,12 +419,19 @@ def serve(
     host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
     port: Annotated[int, typer.Option("--port", min=1, max=65535)] = 8000,
     tokens: Annotated[str | None, typer.Option("--tokens", help="TOML file: [tokens] token = [furnace ids].")] = None,
+    cors_origin: Annotated[list[str] | None, typer.Option(
+        "--cors-origin", help="Let pages of this origin (scheme://host[:port], or *) read the "
+        "API from a browser; repeatable. Default: no CORS headers.")] = None,
 ) -> None:
     """Stream the maps: tile server and browser viewer (http://HOST:PORT/)."""
-    from furnace_wall.pipeline.server.app import serve as run_server
+    from furnace_wall.pipeline.server.app import ServerConfig, create_app, run_app
 
-    err_console.print(f"serving {len(stores)} store(s) on http://{host}:{port}/")
-    run_server(stores, host, port, tokens)
+    config = ServerConfig(cors_origins=tuple(cors_origin or ()))
+    # the stores and the tokens file are read before anything is said to listen
+    server = create_app(stores, tokens, config=config)
+    if not STATE["quiet"]:
+        err_console.print(f"serving {len(stores)} store(s) on http://{host}:{port}/")
+    run_app(server, host, port, config=config)
 
 
 @app.command()

@@ -24,6 +24,7 @@ import fsspec
 
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.runner import Finishing, Runner
+from furnace_wall.storage.consolidated import consolidate
 from furnace_wall.storage.errors import FurnaceError, NoSpaceError, StoreError
 from furnace_wall.storage.integrity import check_store
 from furnace_wall.storage.store import FORMAT_VERSION, FurnaceStore, remove_store, store_exists
@@ -50,12 +51,9 @@ def software_versions() -> dict[str, str]:
 
 
 def _package_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+    from furnace_wall.pipeline.version import package_version
 
-    try:
-        return version("furnace-wall")
-    except PackageNotFoundError:
-        return "0+unknown"
+    return package_version()
 
 
 def fingerprint(cfg: JobConfig) -> str:
@@ -207,6 +205,7 @@ def run_job(
                 "again to resume") from exc
         raise
     store.set_attrs(content_version=uuid.uuid4().hex[:12])
+    consolidate(store.url)  # after the root's last attribute write, resumed runs too
     summary.stats["dask_tasks"] = runner.tasks
     return summary
 
@@ -242,6 +241,8 @@ _DONE = _Done()
 def _complete(store: FurnaceStore, summary: JobSummary, stage: str, info: dict[str, Any]) -> None:
     store.mark_complete(stage, info)
     store.clear_ledger(stage)
+    # the last write of the stage, so outside readers see what it finished
+    consolidate(store.url)
     summary.stats.update(info)
 
 

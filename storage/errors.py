@@ -32,3 +32,15 @@ class StoreError(FurnaceError, OSError):
 class NoSpaceError(StoreError):
     """The store's file system is full: the store is kept, not marked complete, and the same
     command resumes once there is space (the CLI exits 1: the input is not at fault)."""
+
+
+class E57FormatError(FurnaceError, ValueError):
+    """An E57 file that cannot be read or gridded: names the file and what is wrong."""
+
+    def __init__(self, path: str, message: str) -> None:
+        self.path = str(path)
+        self.message = message
+        super().__init__(f"{self.path}: {message}")
+
+    def __reduce__(self):  # noqa: ANN204 - exceptions cross process boundaries (Dask workers)
+        return (type(self), (self.path, self.message))

@@ -1,10 +1,18 @@
 """Difference-map pyramids in the store: ``maps/<method>`` as OME-Zarr 0.5 multiscales.
 
 Each level ``l`` is a group ``maps/<method>/<l>`` holding ``difference`` (float32 metres, NaN =
-not observed, dims ``("z", "theta")``, row 0 the lowest z) and the 1-D coordinates ``z``
+not observed, dims ``("z", "theta")``, row 0 the lowest z; at level 0 filled between the
+points, ``furnace_wall.tasks.fill``), at level 0 ``point_count`` (uint16 points per pixel, 0
+where the difference is filled or NaN) and the 1-D coordinates ``z``
 (metres along the axis, pixel centres) and ``theta`` (radians, pixel centres), so
 ``xarray.open_zarr(store, group="maps/<method>/<l>")`` works as it is. Level l + 1 halves level l
 (rounding up) until both sizes fit one 256 x 256 tile.
+
+Every chunk of ``difference`` is written, all-NaN ones included, and the map's ``furnace_map``
+attribute says so (``every_chunk_written``): a chunk missing from a complete map is then lost
+data, which readers (the tile server, ``furnace_wall.storage.map_chunks``) report as an error
+instead of reading Zarr's fill value as "not observed". An all-NaN 512 x 512 chunk costs 4,336
+bytes (0.4 % of its raw MiB) and a file; none of the demo furnace's 50 map chunks is all NaN.
 """
 
 from __future__ import annotations
@@ -18,10 +26,12 @@ import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
 from furnace_wall.storage.errors import StoreError
-from furnace_wall.storage.store import FurnaceStore
+from furnace_wall.storage.store import DENSE, FurnaceStore
 
 MAP_CHUNK = 512
 TILE = 256
+#: level 0's points per pixel (uint16, saturating), beside ``difference``
+COUNT_ARRAY = "point_count"
 
 #: the maps' codec: lz4 on the float32 bytes as they are. A map is about half NaN (pixels no
 #: point fell in), whose runs lz4 finds as repeats of 4 bytes; the byte shuffle of the other bulk
@@ -30,6 +40,9 @@ TILE = 256
 #: map (49 % finite), one codec thread: 0.675 of the raw size against 0.790, decoded at 2.09
 #: against 1.28 GB/s, encoded at 0.43 against 0.49; a 258 MB band written in 0.93 against 0.92 s
 MAP_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.noshuffle),)
+
+#: ``furnace_map`` attribute of a map whose writer stores every chunk (see the module docstring)
+EVERY_CHUNK_WRITTEN = "every_chunk_written"
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,6 +92,14 @@ def create_map(
             attributes={"units": "m", "long_name": "difference along the reference normal",
                         "positive": "wearing (away from the axis)"},
         )
+        if lv.level == 0:
+            lg.create_array(
+                COUNT_ARRAY, shape=(lv.n_z, lv.n_theta), chunks=(chunk, chunk), dtype="u2",
+                fill_value=0, compressors=MAP_CODECS, dimension_names=("z", "theta"),
+                attributes={"units": "1", "long_name": "points measured in the pixel (0: its "
+                            "difference is filled from the nearest measured pixel, or NaN)",
+                            "valid_max": 65535},
+            )
         z = lg.create_array("z", shape=(lv.n_z,), chunks=(lv.n_z,), dtype="f8",
                             dimension_names=("z",), attributes={"units": "m"})
         z[:] = lv.z_centers()
@@ -112,6 +133,7 @@ def create_map(
             "z_min_m": levels[0].z_min_m,
             "chunk": chunk,
             "tile": TILE,
+            EVERY_CHUNK_WRITTEN: True,
             **(attrs or {}),
         },
     })
@@ -141,12 +163,24 @@ def difference_array(store: FurnaceStore, method: str, level: int) -> zarr.Array
 
 def write_block(store: FurnaceStore, method: str, level: int, row0: int, col0: int,
                 block: np.ndarray) -> None:
-    """Write a chunk-aligned block of a level (whole chunks, or up to the map's edge)."""
-    arr = difference_array(store, method, level)
+    """Write a chunk-aligned block of a level (whole chunks, or up to the map's edge), all-NaN
+    chunks included (``EVERY_CHUNK_WRITTEN``)."""
+    arr = difference_array(store, method, level).with_config(DENSE)
     # no copy of a float32 block (a band's level 0 is 14-34 MB: its copy was a fifth of a band
     # task)
     arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = np.asarray(block,
                                                                              dtype=np.float32)
+
+
+def write_counts(store: FurnaceStore, method: str, row0: int, col0: int,
+                 block: np.ndarray) -> None:
+    """Write a chunk-aligned block of level 0's point counts (uint16)."""
+    try:
+        arr = store.root[f"maps/{method}/0/{COUNT_ARRAY}"]
+    except KeyError as exc:
+        raise StoreError(f"{store.url}: no point counts in maps/{method}/0") from exc
+    arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = np.asarray(block,
+                                                                             dtype=np.uint16)
 
 
 def read_block(store: FurnaceStore, method: str, level: int, rows: slice,

@@ -1,4 +1,4 @@
-"""The furnace store: one Zarr v3 hierarchy per furnace and campaign (DESIGN.md section 4).
+"""The furnace store: one Zarr v3 hierarchy per furnace and campaign (docs/design.md, contracts).
 
 Layout::
 
@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 #: 2: points/<k>/xyz as float32 offsets from the scan's origin (1: float64 world metres)
 FORMAT_VERSION = 2
 
-#: fast codecs for bulk float data (PERFORMANCE.md: the v3 default zstd is 3-6x slower)
+#: fast codecs for bulk float data (the v3 default zstd is 3-6x slower: benchmarks/README.md)
 BULK_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle),)
 #: the stored points: float32 offsets from a per-scan origin, the scan's registration translation
 #: to the millimetre (a scanner sees at most tens of metres, where a float32 offset is within 2 um
@@ -267,7 +267,9 @@ class FurnaceStore:
         if not store_exists(url):
             raise StoreError(f"{url}: no furnace store there")
         try:
-            group = zarr.open_group(str(url), mode=mode, zarr_format=3)
+            # not through the consolidated metadata: it is the view of the last finished stage,
+            # and a running one creates nodes after it (furnace_wall.storage.consolidated)
+            group = zarr.open_group(str(url), mode=mode, zarr_format=3, use_consolidated=False)
         except Exception as exc:  # a corrupt zarr.json, a permission problem
             raise StoreError(f"{url}: cannot open the store: {exc}") from exc
         if "format_version" not in group.attrs:

@@ -407,10 +407,22 @@ def regions(
         text = format_regions(table, fmt.value)
         data = (text if text.endswith("\n") else text + "\n").encode()
     if output is not None:
-        output.write_bytes(data)
+        _write_output(output, data)
     else:
         sys.stdout.buffer.write(data)
         sys.stdout.buffer.flush()
+
+
+def _write_output(path: Path, data: bytes) -> None:
+    """Write a table the user asked for, whole or not at all (a temporary file renamed)."""
+    tmp = path.with_name(f".{path.name}.partial")
+    try:
+        tmp.write_bytes(data)
+        tmp.replace(path)
+    except OSError as exc:
+        if tmp.parent.is_dir():
+            tmp.unlink(missing_ok=True)
+        raise JobError(f"{path}: cannot write the table: {exc.strerror or exc}") from None
 
 
 @app.command()

@@ -497,3 +497,21 @@ def test_simulate_writes_only_into_a_new_empty_or_simulated_folder(tmp_path, fur
         code, _, err = furnace("simulate", out, "--preset", "paper-small", "--points", 5000)
         assert code == 0, err
     assert (out / "truth.json").exists()
+
+
+def test_regions_output_that_cannot_be_written_is_one_line(finished, tmp_path, furnace):
+    store, _ = finished
+    folder = tmp_path / "a-folder"
+    (folder / "x").mkdir(parents=True)
+    afile = tmp_path / "a-file"
+    afile.write_text("mine")
+    for output in (folder, afile / "t.csv"):
+        code, out, err = furnace("regions", store, "--output", output)
+        assert code == 2
+        one_error_line(err, output, "cannot write")
+    assert afile.read_text() == "mine" and (folder / "x").is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "a-folder"]
+    good = tmp_path / "t.csv"
+    code, _, err = furnace("regions", store, "--output", good)
+    assert code == 0, err
+    assert good.read_text().startswith("id,")

@@ -194,9 +194,11 @@ def ingest(
     workers: WorkersOpt = None,
 ) -> None:
     """Index and ingest scan files (PTX, E57) and slice them into sections (no maps)."""
+    from furnace_wall.pipeline.inputs import check_job
     from furnace_wall.pipeline.job import run_job
 
     cfg = _config(scans, out, None)
+    check_job(cfg, force=force)  # before a cluster starts (run_job checks again)
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress) as runner:
         summary = run_job(cfg, runner, force=force, until="sections")
     _print_summary(summary, f"ingested into {cfg.store}")
@@ -213,9 +215,11 @@ def run(
     workers: WorkersOpt = None, performance_report: ReportOpt = None,
 ) -> None:
     """Run every stage: ingest, sections, fit, difference maps, regions."""
+    from furnace_wall.pipeline.inputs import check_job
     from furnace_wall.pipeline.job import run_job
 
     cfg = _config(inputs, out, methods)
+    check_job(cfg, force=force)  # before a cluster starts (run_job checks again)
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress,
                                           performance_report) as runner:
         if runner.dashboard_link and not STATE["quiet"]:
@@ -417,10 +421,22 @@ def regions(
         text = format_regions(table, fmt.value)
         data = (text if text.endswith("\n") else text + "\n").encode()
     if output is not None:
-        output.write_bytes(data)
+        _write_output(output, data)
     else:
         sys.stdout.buffer.write(data)
         sys.stdout.buffer.flush()
+
+
+def _write_output(path: Path, data: bytes) -> None:
+    """Write a table the user asked for, whole or not at all (a temporary file renamed)."""
+    tmp = path.with_name(f".{path.name}.partial")
+    try:
+        tmp.write_bytes(data)
+        tmp.replace(path)
+    except OSError as exc:
+        if tmp.parent.is_dir():
+            tmp.unlink(missing_ok=True)
+        raise JobError(f"{path}: cannot write the table: {exc.strerror or exc}") from None
 
 
 @app.command()

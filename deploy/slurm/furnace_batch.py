@@ -20,6 +20,7 @@ bad input), or 2 with one line on stderr when the recipe's own options are wrong
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import subprocess
 import sys
@@ -160,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         worker_lifetime_args(args.walltime, args.lifetime_margin, args.lifetime_stagger)
         if not Path(args.manifest).is_file():
             raise RecipeError(f"{args.manifest}: no such manifest")
+        if importlib.util.find_spec("dask_jobqueue") is None:
+            raise RecipeError("dask-jobqueue is not installed: pip install \".[jobqueue]\"")
     except RecipeError as exc:
         print(f"error: furnace_batch.py: {exc}", file=sys.stderr)
         return 2

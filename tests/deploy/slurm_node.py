@@ -154,11 +154,12 @@ PartitionName=debug Nodes={node} Default=YES MaxTime=INFINITE State=UP
     env = {**os.environ, "SLURM_CONF": str(conf)}
     cluster = SlurmNode(root, conf, node, procs=procs)
     try:
-        procs["munged"] = subprocess.Popen(
-            [_exe("munged"), "--foreground", "--force", f"--socket={msock}", f"--key-file={key}",
-             f"--pid-file={root / 'munge' / 'munged.pid'}", f"--seed-file={root / 'munge' / 'seed'}",
-             f"--log-file={logs / 'munged.log'}"],
-            stdout=subprocess.DEVNULL, stderr=open(logs / "munged.err", "wb"))  # noqa: SIM115
+        with open(logs / "munged.err", "wb") as err:
+            procs["munged"] = subprocess.Popen(
+                [_exe("munged"), "--foreground", "--force", f"--socket={msock}", f"--key-file={key}",
+                 f"--pid-file={root / 'munge' / 'munged.pid'}", f"--seed-file={root / 'munge' / 'seed'}",
+                 f"--log-file={logs / 'munged.log'}"],
+                stdout=subprocess.DEVNULL, stderr=err)
         _wait_for("munged", msock.exists, procs, logs, timeout_s)
         procs["slurmctld"] = subprocess.Popen([_exe("slurmctld"), "-D", "-i", "-f", str(conf)], env=env,
                                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -4,6 +4,8 @@ worker's job is cancelled mid-batch and when workers retire before their wall ti
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import re
 import subprocess
 import sys
@@ -28,7 +30,7 @@ ALL_STAGES = {"ingest", "sections", "fit", "raster", "regions"}
 BATCH_TIMEOUT_S = 400
 #: a whole batch on Slurm workers: tens of seconds, minutes on a loaded machine
 def cluster_test(fn):
-    return pytest.mark.slow(pytest.mark.timeout(900)(fn))
+    return pytest.mark.slow(pytest.mark.timeout(1200)(fn))
 
 
 
@@ -100,15 +102,15 @@ def log_times(text: str, needle: str) -> list[datetime]:
 
 
 def assert_batch_ok(folder: Path, furnaces, local_maps) -> None:
-    import json
-
+    """The summary says every furnace finished; each store has every stage and the local map
+    of its furnace (a furnace listed again under another name has its scans' map)."""
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["ok"], summary
     assert [r["name"] for r in summary["furnaces"]] == [f.name for f in furnaces]
     for f in furnaces:
         store = folder / "stores" / f"{f.name}.zarr"
         assert ALL_STAGES <= set(stages_of(store)), f.name
-        assert_same_maps(store_maps(str(store)), local_maps[f.name])
+        assert_same_maps(store_maps(str(store)), local_maps[f.folder.name])
 
 
 @cluster_test
@@ -159,16 +161,23 @@ def test_a_worker_job_cancelled_mid_batch(slurm, slurm_env, furnaces, local_maps
 
 @cluster_test
 def test_workers_retire_before_their_walltime_mid_batch(slurm, slurm_env, furnaces, local_maps, tmp_path):
-    # a one-minute wall time, workers retiring after 8 s +- 3 s: each worker leaves mid-batch
-    # (one furnace at a time keeps the batch longer than a worker's life) and hands over
-    manifest = write_manifest(tmp_path, furnaces, concurrency=1)
+    # a one-minute wall time, workers retiring 15 s +- 2 s after they start, so that workers
+    # leave mid-batch: the furnaces one at a time, each twice (six stores), keep the batch longer
+    # than a worker's life on a fast machine. A worker's life must stay well above its longest
+    # task (a task on a retiring worker starts again elsewhere): 8 s on a loaded machine never
+    # got past a fit, and at 12 s the workers spent most of their lives starting.
+    batch = [*furnaces, *(dataclasses.replace(f, name=f"{f.name}-again") for f in furnaces)]
+    manifest = write_manifest(tmp_path, batch, concurrency=1)
+    # Dask waits 15 s before it gives up a gone worker and adapt replaces its job; a test of a
+    # one-minute wall time waits 3 s (workers that retire are not coming back)
+    env = {**slurm_env, "DASK_DISTRIBUTED__DEPLOY__LOST_WORKER_TIMEOUT": "3s"}
     res = subprocess.run(recipe_command(manifest, tmp_path / "logs", "--walltime", "00:01:00",
-                                        "--lifetime-margin", "52s", "--lifetime-stagger", "3s"),
-                         env=slurm_env, capture_output=True, text=True, timeout=BATCH_TIMEOUT_S)
+                                        "--lifetime-margin", "45s", "--lifetime-stagger", "2s"),
+                         env=env, capture_output=True, text=True, timeout=2 * BATCH_TIMEOUT_S)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert_batch_ok(tmp_path, furnaces, local_maps)
+    assert_batch_ok(tmp_path, batch, local_maps)
     # no torn chunk: every chunk decoded above; no write was left half-done
-    for f in furnaces:
+    for f in batch:
         assert not list((tmp_path / "stores" / f"{f.name}.zarr").rglob("*.partial"))
     logs = worker_logs(tmp_path / "logs")
     retired = {j: log_times(t, "Reason: worker-lifetime-reached") for j, t in logs.items()}

@@ -103,3 +103,24 @@ def test_vmax_is_keyword_only_and_the_map_may_be_named() -> None:
     np.testing.assert_array_equal(colorize(diff_m=d, vmax_m=0.04), colorize(d, vmax_m=0.04))
     with pytest.raises(TypeError):
         colorize(d, 0.04)  # type: ignore[misc]
+
+
+def test_full_colour_is_at_the_repair_depth_by_default() -> None:
+    """Without vmax_m the map saturates at the inspectors' repair depth (the regions' default
+    depth): a wall that needs repair is full red or blue."""
+    from furnace_wall.tasks.regions import DEFAULT_MIN_DEPTH_M
+
+    d = np.linspace(-0.08, 0.08, 161)
+    np.testing.assert_array_equal(colorize(d), colorize(d, vmax_m=DEFAULT_MIN_DEPTH_M))
+
+
+def test_a_half_precision_map_takes_the_levels_of_its_values() -> None:
+    """float16 differences (or any other number type) are coloured by their exact values, as
+    float64 ones: half-precision arithmetic would misround next to a level border."""
+    step = 0.05 / 128.0
+    v = ((np.arange(-128, 128) + 0.5) * step * (1 + np.linspace(-4e-3, 4e-3, 256)))
+    half = v.astype(np.float16)
+    np.testing.assert_array_equal(colorize(half), colorize(half.astype(np.float64)))
+    lut = lookup_table()
+    for value, rgba in zip(half.tolist(), colorize(half), strict=True):
+        assert rgba.tolist() == lut[exact_level(value, 0.05)].tolist()

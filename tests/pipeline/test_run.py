@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -140,7 +141,9 @@ def test_pyramid_levels_are_nan_aware_means(furnace_job):
     l0 = maps.read_block(store, "nominal", 0, slice(0, 64), slice(0, 64)).astype(np.float64)
     l1 = maps.read_block(store, "nominal", 1, slice(0, 32), slice(0, 32))
     blocks = l0.reshape(32, 2, 32, 2).transpose(0, 2, 1, 3).reshape(32, 32, 4)
-    with np.errstate(invalid="ignore"), pytest.warns(RuntimeWarning):
+    # numpy warns of the cells with no value; a filled map may have none
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
         expect = np.nanmean(blocks, axis=2)
     np.testing.assert_allclose(l1, expect, rtol=1e-5, atol=1e-7, equal_nan=True)
 

@@ -33,7 +33,8 @@ def _columns(grid: RegionGrid, record: dict[str, Any]) -> tuple[int, int]:
 
 def region_feature(store: FurnaceStore, method: str, grid: RegionGrid,
                    record: dict[str, Any]) -> dict[str, Any]:
-    """One region as a GeoJSON Feature (a Polygon, or a MultiPolygon of several parts)."""
+    """One region as a GeoJSON Feature (a Polygon, or a MultiPolygon of several parts; no
+    geometry for a region without ids in the label image)."""
     _t0, z0, _t1, z1 = record["bbox"]
     r0 = round((z0 - grid.z_min_m) / grid.pixel_z_m)
     r1 = round((z1 - grid.z_min_m) / grid.pixel_z_m)
@@ -43,8 +44,9 @@ def region_feature(store: FurnaceStore, method: str, grid: RegionGrid,
     polygons = mask_polygons(labels == int(record["id"]))
     coords = [[[[(c0 + x) * grid.pixel_theta_rad, grid.z_min_m + (r0 + y) * grid.pixel_z_m]
                 for x, y in ring] for ring in poly] for poly in polygons]
-    geometry = ({"type": "Polygon", "coordinates": coords[0]} if len(coords) == 1
-                else {"type": "MultiPolygon", "coordinates": coords})
+    # no ids: a region the label image could not hold whole (``stages.labels``)
+    geometry = (None if not coords else {"type": "Polygon", "coordinates": coords[0]}
+                if len(coords) == 1 else {"type": "MultiPolygon", "coordinates": coords})
     props = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
              for k, v in flat_region(record).items()}
     return {"type": "Feature", "id": int(record["id"]), "geometry": geometry,

@@ -5,7 +5,8 @@ Each task reads its band's columns of level 0 with a window reaching the widest 
 the region rule's halo) past it on each side, labels them, and writes its columns of every
 level (level l takes every 2^l-th pixel of level 0, whole chunks: ``maps.label_chunks``). So
 napari and other OME-Zarr viewers overlay the regions on the map, and a dashboard finds a
-pixel's region by its id in the ``regions/<method>`` table.
+pixel's region by its id in the ``regions/<method>`` table. A region the window cannot hold
+whole (wider than ``WINDOW_PIXELS`` allows, or a ring all the way round the wall) gets no ids.
 """
 
 from __future__ import annotations
@@ -14,10 +15,14 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from furnace_wall.pipeline.runner import Runner
-from furnace_wall.pipeline.stages.regions import RegionsPlan, read_band
+from furnace_wall.pipeline.stages.regions import BAND_PIXELS, RegionsPlan, read_band
 from furnace_wall.storage import maps
 from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.labels import region_labels, region_reach
+
+#: pixels a label task's window holds at most (band and reach; ~20 bytes each at the peak, as
+#: the regions stage's bands): a region wider than the window allows gets no ids
+WINDOW_PIXELS = 2 * BAND_PIXELS
 
 #: RGBA of each kind's ids in viewers (wearing red, scaffolding blue, half transparent)
 KIND_RGBA = {"wearing": (230, 50, 40, 160), "scaffolding": (40, 90, 230, 160)}
@@ -51,7 +56,9 @@ def run_labels(store: FurnaceStore, runner: Runner, plans: Mapping[str, RegionsP
         chunk = int(maps.map_info(store, method).get("chunk", maps.MAP_CHUNK))
         colours = {int(r["id"]): KIND_RGBA[str(r["kind"])] for r in tables[method]}
         maps.create_labels(store, method, levels, chunk=chunk, colours=colours)
-        reach[method] = region_reach(tables[method], plan.grid, plan.rule)
+        widest_band = max(c1 - c0 for c0, c1 in plan.bands)
+        room = (WINDOW_PIXELS // max(plan.grid.n_z, 1) - widest_band) // 2 - plan.rule.halo
+        reach[method] = max(0, min(region_reach(tables[method], plan.grid, plan.rule), room))
     items = [(m, band) for m in plans for band in plans[m].bands]
     done = runner.map("labels", label_task, items, store.url, dict(plans), dict(tables), reach)
     out = dict.fromkeys(plans, 0)

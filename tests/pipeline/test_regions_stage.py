@@ -284,3 +284,29 @@ def test_regions_are_of_the_measured_pixels_only(store):
     with Runner("sync") as runner:
         table = compute_regions(store, "nominal", runner)
     assert next(r for r in table if r["centroid_z_m"] < 2.0)["n_filled"] == 300
+
+
+def test_a_region_wider_than_the_label_window_gets_no_ids(store, monkeypatch):
+    import zarr
+
+    from furnace_wall.pipeline.outlines import regions_geojson
+    from furnace_wall.pipeline.stages import labels as labels_stage
+
+    monkeypatch.setattr(labels_stage, "WINDOW_PIXELS", 1)     # no reach past a band
+    with Runner("sync") as runner:
+        info = run_regions(config(store.url), store, runner)
+    table = regions_table(store, "nominal")
+    ids = np.asarray(zarr.open_group(store.url, mode="r")["maps/nominal/labels/regions/0/"
+                                                          "region_id"][:])
+    bands = plan_regions(store, "nominal").bands
+    edges = {c for band in bands for c in band}
+    for r in table:
+        c0 = round(r["bbox"][0] / (2 * math.pi / N_THETA))
+        c1 = round(r["bbox"][2] / (2 * math.pi / N_THETA))
+        # inside one band, off its edge columns, not across theta = 0
+        inside = c0 < c1 and any(a < c0 and c1 < b for a, b in bands) and not edges & {c0, c1}
+        assert int((ids == r["id"]).sum()) == (r["n_pixels"] + r["n_filled"] if inside else 0)
+    assert info["labelled_pixels_nominal"] == int((ids > 0).sum()) > 0
+    doc = regions_geojson(store, "nominal", table)
+    assert [f["geometry"] is None for f in doc["features"]] == \
+        [int((ids == r["id"]).sum()) == 0 for r in table]

@@ -20,6 +20,7 @@ Every table and key is optional except ``scans``; omitted values take the paper'
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import os
 import posixpath
 import tomllib
@@ -92,6 +93,8 @@ class JobConfig:
     name: str = "furnace"
     methods: tuple[str, ...] = ("nominal",)
     seed: int = 0
+    #: the campaign's date (ISO ``YYYY-MM-DD``), which turns change between stores into a rate
+    date: str | None = None
     ingest: IngestParams = field(default_factory=IngestParams)
     sections: SectionParams = field(default_factory=SectionParams)
     circles: CircleParams = field(default_factory=CircleParams)
@@ -109,6 +112,7 @@ class JobConfig:
         d = self.to_dict()
         d.pop("store")
         d.pop("name")
+        d.pop("date")  # when it was scanned does not change the map
         return d
 
     def replace(self, **changes: Any) -> JobConfig:
@@ -194,6 +198,7 @@ def build_config(
         seed = int(job.pop("seed", 0))
     except (TypeError, ValueError):
         raise JobError(f"{where}: [job] seed must be an integer") from None
+    date = _job_date(job.pop("date", None), where)
     if job:
         raise JobError(f"{where}: unknown key(s) in [job]: {sorted(job)}")
     tables: dict[str, Any] = {}
@@ -208,10 +213,25 @@ def build_config(
         name=name,
         methods=tuple(dict.fromkeys(methods)),
         seed=seed,
+        date=date,
         **tables,
     )
     validate(cfg, where)
     return cfg
+
+
+def _job_date(value: Any, where: str) -> str | None:
+    """``[job] date`` as an ISO date string: a TOML date (``2026-05-01``) or such a string."""
+    if value is None:
+        return None
+    if isinstance(value, datetime.datetime):
+        value = value.date()
+    if isinstance(value, datetime.date):
+        return value.isoformat()
+    try:
+        return datetime.date.fromisoformat(str(value)).isoformat()
+    except ValueError:
+        raise JobError(f"{where}: [job] date = {value!r} is not a date (YYYY-MM-DD)") from None
 
 
 def validate(cfg: JobConfig, where: str) -> None:
@@ -264,6 +284,8 @@ def _toml_value(v: Any) -> str:
         return "true" if v else "false"
     if isinstance(v, int | float):
         return repr(v)
+    if isinstance(v, datetime.date):  # a TOML local date, unquoted
+        return v.isoformat()
     if isinstance(v, list | tuple):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     s = str(v).replace("\\", "\\\\").replace('"', '\\"')

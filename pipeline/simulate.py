@@ -76,3 +76,82 @@ def write_simulation(
         "seed": seed,
     }))
     return SimulationFiles(out, paths, truth, job, total)
+
+
+@dataclass(frozen=True, slots=True)
+class EpochFiles:
+    out: Path
+    epochs: list[SimulationFiles]
+    change_truth: Path
+
+
+def write_epochs(
+    out: str | os.PathLike[str],
+    *,
+    preset: str,
+    epochs: int,
+    seed: int = 0,
+    scale: float = 1.0,
+    points: int | None = None,
+    methods: list[str] | None = None,
+    progress: Any = None,
+) -> EpochFiles:
+    """Simulate ``epochs`` campaigns of one furnace: ``OUT/epoch-<k>/`` as ``write_simulation``
+    writes one (its job file dated ``[job] date``) and ``OUT/change-truth.json``."""
+    import datetime
+
+    from furnace_wall.tasks.simulate.epochs import simulate_epochs
+
+    if points is not None and points < 1000:
+        raise JobError(f"--points must be at least 1000, not {points}")
+    try:
+        series = simulate_epochs(preset, epochs=epochs, seed=seed, scale=scale, points=points)
+    except ValueError as exc:
+        raise JobError(f"--epochs: {exc}") from None
+    out = Path(out)
+    written = []
+    for k, sim in enumerate(series.epochs):
+        name = f"{preset}-seed{seed}-epoch{k}"
+        written.append(_write_files(out / f"epoch-{k}", sim, name, methods or ["robust"],
+                                    datetime.date.fromisoformat(series.dates[k]), progress))
+    change = out / "change-truth.json"
+    tmp = change.with_suffix(".json.partial")
+    tmp.write_text(json.dumps(series.change_truth, indent=1))
+    tmp.replace(change)
+    return EpochFiles(out, written, change)
+
+
+def _write_files(out: Path, sim: Any, name: str, methods: list[str], date: Any,
+                 progress: Any) -> SimulationFiles:
+    """One campaign's scans, truth.json and dated job.toml under ``out``."""
+    (out / "scans").mkdir(parents=True, exist_ok=True)
+    paths: list[Path] = []
+    total = 0
+    ctx = progress.stage(f"simulate {out.name}", sim.n_scans) if progress is not None else None
+    advance = ctx.__enter__() if ctx is not None else (lambda: None)
+    try:
+        for i, scan in enumerate(sim.scans()):
+            path = out / "scans" / f"scan-{i:02d}.ptx"
+            write_ptx(str(path), [PTXScan(
+                xyz=scan.xyz, intensity=scan.intensity, matrix=scan.matrix,
+                scanner_position=scan.scanner_position, scanner_axes=scan.scanner_axes)])
+            paths.append(path)
+            total += int(scan.xyz.shape[0] * scan.xyz.shape[1])
+            advance()
+    finally:
+        if ctx is not None:
+            ctx.__exit__(None, None, None)
+    truth = out / "truth.json"
+    tmp = truth.with_suffix(".json.partial")
+    tmp.write_text(json.dumps(sim.truth, indent=1))
+    tmp.replace(truth)
+    job = out / "job.toml"
+    job.write_text(job_toml({
+        "name": name,
+        "scans": [f"scans/{p.name}" for p in paths],
+        "store": f"{name}.zarr",
+        "methods": methods,
+        "seed": sim.seed,
+        "date": date,
+    }))
+    return SimulationFiles(out, paths, truth, job, total)

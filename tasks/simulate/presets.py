@@ -176,8 +176,8 @@ def _check_points(points: int, minimum: int) -> int:
     return int(points)
 
 
-def _scan_rng(seed: int, index: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1, index)))
+def _scan_rng(seed: int, index: int, key: tuple[int, ...] = (1,)) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(*key, index)))
 
 
 def _layout_rng(seed: int) -> np.random.Generator:
@@ -432,6 +432,10 @@ class _FurnacePlan:
     seed: int
     truth: dict
     n_scans: int
+    #: spawn key prefix of the scans' noise (another one per epoch, ``epochs.py``)
+    noise_key: tuple[int, ...] = (1,)
+    #: (4, 4) survey error applied to the registrations, world' = R world + t in column form
+    registration: np.ndarray | None = None
 
     @classmethod
     def build(cls, seed: int, scale: float, total_points: int) -> _FurnacePlan:
@@ -499,7 +503,7 @@ class _FurnacePlan:
         basis = np.stack([e1, e2, ax])
         rotation = basis @ sc.axes_world.T                  # scanner direction -> local
         shape = (self.azimuth_rad.shape[0], self.zenith_rad.shape[0])
-        rng = _scan_rng(self.seed, index)
+        rng = _scan_rng(self.seed, index, self.noise_key)
         n_range = rng.standard_normal(shape, dtype=np.float32)
         n_int = rng.standard_normal(shape, dtype=np.float32)
         u_drop = rng.random(shape, dtype=np.float32)
@@ -509,5 +513,10 @@ class _FurnacePlan:
         matrix = np.eye(4)
         matrix[:3, :3] = sc.axes_world
         matrix[3, :3] = sc.position_world
-        return SimScan(xyz, intensity, matrix, tuple(float(v) for v in sc.position_world),
-                       sc.axes_world.copy(), hit)
+        if self.registration is not None:
+            # world = p . M (row vectors), so world' = R world + t is M33 R^T and pos R^T + t
+            rot, shift = self.registration[:3, :3], self.registration[:3, 3]
+            matrix[:3, :3] = sc.axes_world @ rot.T
+            matrix[3, :3] = sc.position_world @ rot.T + shift
+        return SimScan(xyz, intensity, matrix, tuple(float(v) for v in matrix[3, :3]),
+                       matrix[:3, :3].copy(), hit)

@@ -1,4 +1,5 @@
-"""The ``furnace`` command line: simulate, ingest, run, demo, evaluate, regions, serve, info.
+"""The ``furnace`` command line: simulate, ingest, run, demo, evaluate, regions, serve, info,
+compare.
 
 Bad input exits with status 2 and one line on stderr (``error: FILE:LINE: what``); ``--debug``
 shows the traceback instead.
@@ -16,10 +17,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from furnace_wall.storage.errors import FurnaceError
 from rich.console import Console
 from rich.table import Table
-
-from furnace_wall.storage.errors import FurnaceError
 
 app = typer.Typer(
     name="furnace",
@@ -84,17 +84,37 @@ def simulate(
     seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
     scale: Annotated[float, typer.Option("--scale", help="Size of the furnace (1 = 23 m high).")] = 1.0,
     points: Annotated[int | None, typer.Option("--points", help="Total points over all scans.")] = None,
+    epochs: Annotated[int | None, typer.Option(
+        "--epochs", min=2, help="Campaigns of one furnace, dated, under OUT/epoch-<k>/ "
+        "(furnace preset), with OUT/change-truth.json.")] = None,
 ) -> None:
     """Simulate a scanned furnace: PTX files, the truth (truth.json) and a job file."""
     from furnace_wall.pipeline.simulate import write_simulation
 
     t0 = time.perf_counter()
+    if epochs is not None:
+        _simulate_epochs(out, preset.value, seed, scale, points, epochs, t0)
+        return
     with _progress() as progress:
         files = write_simulation(out, preset=preset.value, seed=seed, scale=scale, points=points,
                                  progress=progress)
     console.print(f"wrote {len(files.scans)} scan(s), {files.points:,} points, in "
                   f"{time.perf_counter() - t0:.1f} s")
     console.print(f"  scans  {files.out / 'scans'}\n  truth  {files.truth}\n  job    {files.job}")
+
+
+def _simulate_epochs(out: Path, preset: str, seed: int, scale: float, points: int | None,
+                     epochs: int, t0: float) -> None:
+    from furnace_wall.pipeline.simulate import write_epochs
+
+    with _progress() as progress:
+        series = write_epochs(out, preset=preset, epochs=epochs, seed=seed, scale=scale,
+                              points=points, progress=progress)
+    console.print(f"wrote {len(series.epochs)} campaigns of {series.epochs[0].points:,} points "
+                  f"in {time.perf_counter() - t0:.1f} s")
+    for files in series.epochs:
+        console.print(f"  job    {files.job}")
+    console.print(f"  change truth  {series.change_truth}")
 
 
 def _config(inputs: list[str], out: str | None, methods: str | None):  # noqa: ANN202
@@ -216,9 +236,8 @@ def batch(
     """Many furnaces on one cluster at once, each to its own store, with a summary table."""
     import dataclasses
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from furnace_wall.pipeline.batch import load_manifest, run_batch
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     m = load_manifest(manifest)
     if summary:
@@ -349,6 +368,51 @@ def serve(
     server = create_app(stores, tokens, config=config)
     err_console.print(f"serving {len(stores)} store(s) on http://{host}:{port}/")
     run_app(server, host, port, config=config)
+
+
+@app.command()
+def compare(
+    baseline: Annotated[str, typer.Argument(help="The earlier campaign's furnace store.")],
+    current: Annotated[str, typer.Argument(help="The later campaign's furnace store.")],
+    out: Annotated[str, typer.Option("--out", "-o", help="The change store to write.")],
+    method: Annotated[str, typer.Option(
+        "--method", "-m", help="The baseline's reference both are measured against.")] = "robust",
+    cell: Annotated[float, typer.Option("--cell", help="Change cell side, metres.")] = 0.05,
+    registration: Annotated[float | None, typer.Option(
+        "--registration", help="Registration uncertainty along the normal, metres (default: "
+        "from the alignment).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace a change store.")] = False,
+    scheduler: SchedulerOpt = None, scheduler_file: SchedulerFileOpt = None,
+    workers: WorkersOpt = None,
+) -> None:
+    """Change between two campaigns: align the current to the baseline, map the change."""
+    from furnace_wall.pipeline.stages.compare import run_compare
+
+    t0 = time.perf_counter()
+    with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress) as runner:
+        info = run_compare(baseline, current, out, runner, method=method, cell_m=cell,
+                           registration_m=registration, force=force)
+    for line in _compare_lines(info):
+        console.print(line)
+    console.print(f"  store  {out}  ({time.perf_counter() - t0:.1f} s)")
+
+
+def _compare_lines(info: dict) -> list[str]:
+    t, a = info["transform"], info["alignment"]
+    shift = ", ".join(f"{v * 1000:.1f}" for v in t["shift_at_axis_m"])
+    lines = [f"pair {info['pair']}",
+             f"  transform  rotation {t['rotation_deg']:.4f} deg (about the axis "
+             f"{t['turn_about_axis_deg']:.4f} deg), axis point moved ({shift}) mm",
+             f"  residual   {a['sigma_m'] * 1000:.2f} mm robust sigma, {a['rms_m'] * 1000:.2f} mm "
+             f"rms over {a['weighted_points']:,} of {a['points']:,} points, "
+             f"{a['iterations']} iterations",
+             f"  change     {info['cells_significant']:,} of {info['cells_observed']:,} cells "
+             f"significant ({100 * info['significant_share']:.2f} %), level of detection "
+             f"from the registration {info['registration_median_m'] * 1000:.2f} mm (median)"]
+    if info.get("years"):
+        lines.append(f"  dates      {info['dates'][0]} to {info['dates'][1]} "
+                     f"({info['years']:.2f} years): rate in m/year stored")
+    return lines
 
 
 @app.command()

@@ -201,6 +201,31 @@ def pair_truth(model_b: WallModel, model_c: WallModel) -> list[dict[str, Any]]:
     return out
 
 
+def wall_dict(model: WallModel) -> dict[str, Any]:
+    """Segments, distortion and patches (geometry only: no areas) of a wall, as truth.json."""
+    return {"segments": [s.to_dict() for s in model.segments],
+            "distortion": model.distortion.to_dict(),
+            "patches": [{"id": int(p.id), "kind": p.kind, "sign": int(p.sign),
+                         "theta_rad": float(p.theta_rad), "z_m": float(p.z_m),
+                         "width_m": float(p.width_m), "height_m": float(p.height_m),
+                         "depth_m": float(p.depth_m)} for p in model.patches]}
+
+
+def _truth_parts(model: WallModel, shifted: WallModel, cache: dict[tuple[int, float], dict]
+                 ) -> dict[str, Any]:
+    """``shifted.truth_parts()``, each patch's areas and volumes computed once: a turn and a
+    shift of the map coordinates do not change them (they took seconds a patch)."""
+    out = wall_dict(shifted)
+    records = []
+    for p, q in zip(model.patches, shifted.patches, strict=True):
+        key = (p.id, p.depth_m)
+        if key not in cache:
+            cache[key] = p.to_dict(model.segments, model.distortion)
+        records.append({**cache[key], "theta_rad": float(q.theta_rad), "z_m": float(q.z_m)})
+    out["patches"] = records
+    return out
+
+
 def true_change(theta_rad: np.ndarray, z_m: np.ndarray, pair: Mapping[str, Any]) -> np.ndarray:
     """True change (metres, current minus baseline along the normal, + = away from the axis)
     at points of the baseline's map frame, from a ``change_truth["pairs"]`` entry."""
@@ -257,6 +282,7 @@ def simulate_epochs(preset: str, *, epochs: int, seed: int = 0, scale: float = 1
 
     sims = []
     motions = []
+    cache = {(p["id"], p["depth_m"]): p for p in base.truth["patches"]}
     for k, model in enumerate(models):
         wall = pack_wall(model)
         scene = Scene(wall, scene0.z_bottom_m, scene0.z_top_m, scene0.pipes, scene0.platform)
@@ -267,7 +293,7 @@ def simulate_epochs(preset: str, *, epochs: int, seed: int = 0, scale: float = 1
         moved, alpha, beta = frame_motion(frame, reg)
         motions.append((reg, alpha, beta))
         truth = dict(base.truth)
-        truth.update(shifted_model(model, alpha, beta).truth_parts())
+        truth.update(_truth_parts(model, shifted_model(model, alpha, beta), cache))
         truth["axis"] = moved.to_dict()
         truth["wall_z_range_m"] = [v + beta for v in base.truth["wall_z_range_m"]]
         truth["scanners"] = [
@@ -305,8 +331,8 @@ def simulate_epochs(preset: str, *, epochs: int, seed: int = 0, scale: float = 1
                                      "(column form)",
             "frame_turn_rad": a0 - a, "frame_shift_m": b0 - b,
             "patches": pair_truth(models[0], models[k]),
-            "baseline_wall": shifted_model(models[0], a0, b0).truth_parts(),
-            "current_wall": shifted_model(models[k], a0, b0).truth_parts(),
+            "baseline_wall": wall_dict(shifted_model(models[0], a0, b0)),
+            "current_wall": wall_dict(shifted_model(models[k], a0, b0)),
         })
     change = {"preset": "furnace", "seed": seed, "scale": float(scale), "dates": list(dates),
               "frame": "every wall and patch position in the baseline's (epoch 0's) map frame",

@@ -381,6 +381,9 @@ def compare(
     registration: Annotated[float | None, typer.Option(
         "--registration", help="Registration uncertainty along the normal, metres (default: "
         "from the alignment).")] = None,
+    normal_lod: Annotated[bool, typer.Option(
+        "--normal-lod", help="M3C2's 1.96 in the level of detection (default: Student's t for "
+        "each cell's points).")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace a change store.")] = False,
     scheduler: SchedulerOpt = None, scheduler_file: SchedulerFileOpt = None,
     workers: WorkersOpt = None,
@@ -391,7 +394,7 @@ def compare(
     t0 = time.perf_counter()
     with _progress() as progress, _runner(scheduler, scheduler_file, workers, progress) as runner:
         info = run_compare(baseline, current, out, runner, method=method, cell_m=cell,
-                           registration_m=registration, force=force)
+                           registration_m=registration, student=not normal_lod, force=force)
     for line in _compare_lines(info):
         console.print(line)
     console.print(f"  store  {out}  ({time.perf_counter() - t0:.1f} s)")

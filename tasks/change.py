@@ -7,8 +7,12 @@ sum and sum of squares of those distances (``cell_moments``: partial sums that a
 chunks). From them ``change_from_moments`` gives
 
 - change = mean_current - mean_baseline (metres, + = the wall moved away from the axis, wearing);
-- lod = 1.96 sqrt(s_b^2 / n_b + s_c^2 / n_c) + registration (M3C2's level of detection at 95 %,
-  Lague et al. 2013, with the registration's uncertainty added as a distance along the normal);
+- lod = q sqrt(s_b^2 / n_b + s_c^2 / n_c) + registration (M3C2's level of detection at 95 %,
+  Lague et al. 2013, with the registration's uncertainty added as a distance along the normal),
+  q = 1.96 (M3C2's normal quantile) or, by default, the 97.5 % quantile of Student's t for the
+  cell's Welch-Satterthwaite degrees of freedom: a cell holds ~10 points of a campaign, where
+  1.96 with sample variances lets ~1.4 % of unchanged cells through (measured on the simulated
+  campaigns) instead of the 5 % tail it means, and q tends to 1.96 as the cell fills;
 - significant = |change| > lod.
 
 A cell with fewer than ``min_points`` points of either campaign has no change (NaN).
@@ -99,7 +103,7 @@ def mean_var(moments: np.ndarray, min_points: int = MIN_POINTS
 
 
 def change_from_moments(baseline: np.ndarray, current: np.ndarray, registration_m: np.ndarray
-                        | float, *, min_points: int = MIN_POINTS
+                        | float, *, min_points: int = MIN_POINTS, student: bool = True
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Change, level of detection and significance per cell.
 
@@ -111,6 +115,8 @@ def change_from_moments(baseline: np.ndarray, current: np.ndarray, registration_
         The registration's uncertainty along the normal, per cell or one value (metres).
     min_points : int
         Fewest points of each campaign a cell needs.
+    student : bool
+        Student's t quantile for the cell's Welch degrees of freedom (else 1.96).
 
     Returns
     -------
@@ -123,7 +129,15 @@ def change_from_moments(baseline: np.ndarray, current: np.ndarray, registration_
     mc, vc, nc = mean_var(current, min_points)
     change = mc - mb
     with np.errstate(invalid="ignore", divide="ignore"):
-        lod = LOD_Z * np.sqrt(vb / nb + vc / nc) + registration_m
+        ub, uc = vb / nb, vc / nc
+        q = LOD_Z
+        if student:
+            from scipy.stats import t as student_t
+
+            dof = (ub + uc) ** 2 / (ub**2 / (nb - 1) + uc**2 / (nc - 1))
+            q = np.where(np.isfinite(dof) & (dof > 0),
+                         student_t.ppf(0.975, np.where(dof > 0, dof, 1.0)), LOD_Z)
+        lod = q * np.sqrt(ub + uc) + registration_m
     lod = np.where(np.isfinite(change), lod, np.nan)
     significant = np.abs(np.nan_to_num(change)) > np.nan_to_num(lod, nan=np.inf)
     return change, lod, significant

@@ -180,7 +180,7 @@ def _levels(level0: dict[str, np.ndarray], grid: ChangeGrid
 def run_compare(baseline_url: str, current_url: str, out_url: str, runner: Runner, *,
                 method: str = "robust", cell_m: float = CELL_M,
                 sample_points: int = SAMPLE_POINTS, registration_m: float | None = None,
-                force: bool = False) -> dict[str, Any]:
+                student: bool = True, force: bool = False) -> dict[str, Any]:
     """Align the current campaign to the baseline's frame and write the change store.
 
     Parameters
@@ -201,6 +201,9 @@ def run_compare(baseline_url: str, current_url: str, out_url: str, runner: Runne
     registration_m : float, optional
         The registration's uncertainty along the normal (metres) in the level of detection;
         default 1.96 times the alignment's own standard error per cell.
+    student : bool
+        The level of detection's quantile from Student's t for each cell's degrees of freedom
+        (else M3C2's 1.96, ``tasks/change.py``).
     force : bool
         Replace a furnace store at ``out_url``.
 
@@ -277,7 +280,7 @@ def run_compare(baseline_url: str, current_url: str, out_url: str, runner: Runne
     excess = excess_spread(moments_b, moments_c)
     reg = (LOD_Z * np.maximum(sigma, excess) if registration_m is None
            else np.full(sigma.shape, float(registration_m)))
-    change, lod, significant = change_from_moments(moments_b, moments_c, reg)
+    change, lod, significant = change_from_moments(moments_b, moments_c, reg, student=student)
     shape = (grid.n_z, grid.n_theta)
     level0: dict[str, np.ndarray] = {"change": change.reshape(shape).astype(np.float32),
                                      "lod": lod.reshape(shape).astype(np.float32),
@@ -308,6 +311,7 @@ def run_compare(baseline_url: str, current_url: str, out_url: str, runner: Runne
                            "normal per cell and the change's spread past the points' noise"
                            if registration_m is None else float(registration_m)),
         "excess_spread_m": excess,
+        "lod_quantile": "student-t (Welch)" if student else "normal (1.96)",
         "registration_median_m": float(np.median(np.broadcast_to(reg, change.shape))),
         "cells_observed": int(observed.sum()),
         "cells_significant": int(significant.sum()),

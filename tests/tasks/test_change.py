@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.stats import t as student_t
 from furnace_wall.tasks.change import (
     ChangeGrid,
     cell_moments,
@@ -44,7 +45,8 @@ def test_moments_and_change_match_naive_statistics():
     dc[:20] = 0.5                                   # not this wall: past the gate
     mb = cell_moments(cell, db, GRID.n_cells, 0.3)
     mc = cell_moments(cell, dc, GRID.n_cells, 0.3)
-    change, lod, sig = change_from_moments(mb, mc, 0.001)
+    change, lod, sig = change_from_moments(mb, mc, 0.001, student=False)
+    change_t, lod_t, _sig_t = change_from_moments(mb, mc, 0.001)
     for k in range(GRID.n_cells):
         b = db[(cell == k) & (np.abs(db) < 0.3)]
         c = dc[(cell == k) & (np.abs(dc) < 0.3)]
@@ -56,6 +58,11 @@ def test_moments_and_change_match_naive_statistics():
         assert change[k] == pytest.approx(want, abs=1e-12)
         assert lod[k] == pytest.approx(want_lod, rel=1e-9)
         assert sig[k] == (abs(want) > want_lod)
+        ub, uc = b.var(ddof=1) / b.size, c.var(ddof=1) / c.size
+        dof = (ub + uc) ** 2 / (ub**2 / (b.size - 1) + uc**2 / (c.size - 1))
+        assert lod_t[k] == pytest.approx(student_t.ppf(0.975, dof) * math.sqrt(ub + uc) + 0.001,
+                                         rel=1e-9)
+        assert change_t[k] == change[k]
     # the 2 cm change is found in every cell that has it, the others stay mostly quiet
     has = (np.arange(GRID.n_cells) % 5 == 0) & np.isfinite(change)
     assert sig[has].all()

@@ -41,9 +41,9 @@ def pair(tmp_path_factory):
 def test_change_against_truth(pair):
     """On the simulated pair (2 years apart, a survey error of ~0.05 degrees and centimetres):
     every true change of 1 cm or more is found, the change's median error is under 2 mm and
-    the transform is within 2 mm over the wall. The issue's bars of 0.5 % false significant
-    cells and 0.005 degrees are not yet met on this small furnace (measured: 0.9 % and
-    0.008 degrees, docs/change.md); the test holds what is met today: under 1.5 % and 0.01."""
+    the transform is within 2 mm over the wall and 0.005 degrees. The bar of 0.5 % false
+    significant cells is not yet met on this small furnace (measured: 0.9 %, docs/change.md);
+    the test holds what is met today: under 1.5 %."""
     root, files, stores, out, info = pair
     truth = json.loads(files.change_truth.read_text())
     base_truth = json.loads(files.epochs[0].truth.read_text())
@@ -53,7 +53,7 @@ def test_change_against_truth(pair):
     assert s["recall_1cm"] >= 0.9
     assert s["median_error_m"] <= 0.002
     assert s["transform_error_m"] <= 0.002
-    assert s["transform_error_deg"] <= 0.01
+    assert s["transform_error_deg"] <= 0.005
     assert s["false_significant"] <= 0.015
     assert info["years"] == pytest.approx(truth["pairs"][0]["years"])
 

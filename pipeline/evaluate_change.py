@@ -56,7 +56,7 @@ def score_change(change_url: str, baseline_url: str, change_truth: Mapping[str, 
     surface = surface_class(info["method"]).from_params(base.read_reference(info["method"]))
     pair = change_truth["pairs"][pair_index]
     g = info["grid"]
-    n_z, n_t = int(g["n_z"]), int(g["n_theta"])
+    n_t = int(g["n_theta"])
     dz, dt = float(g["cell_z_m"]), float(g["cell_theta_rad"])
     change = arrays["change"].astype(np.float64).reshape(-1)
     significant = arrays["significant"].reshape(-1) > 0

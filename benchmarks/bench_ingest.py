@@ -29,8 +29,8 @@ from common import WORK, clear_store, median, simulated, worker_peak_rss_mb, wri
 
 
 def pandas_parse(files: list[Path]) -> tuple[float, int]:
-    """pandas' C parser on the files, in a fresh process: a Runner gives its own process the
-    workers' malloc settings (``furnace_wall.pipeline.runner.keep_freed_memory``), which are not pandas'."""
+    """pandas' C parser on the files, in a fresh process: this one has the workers' malloc
+    settings (``furnace_wall.pipeline.tuning.tune_driver``), which are not pandas'."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -81,6 +81,7 @@ def run_size(points: int, repeats: int, workers: int) -> dict:
     from furnace_wall.pipeline.config import load_job
     from furnace_wall.pipeline.job import run_job
     from furnace_wall.pipeline.runner import Runner
+    from furnace_wall.pipeline.tuning import tune_driver
 
     out = simulated(points)
     cfg = load_job(str(out / "job.toml"), env={})
@@ -91,6 +92,7 @@ def run_size(points: int, repeats: int, workers: int) -> dict:
     base_t, base_n = pandas_parse(files)
     ingest_t, slice_t, rss = [], [], []
     stats = {}
+    tune_driver(None)  # as the command line does
     with Runner(None, workers=workers) as runner:
         for _ in range(repeats):
             clear_store(cfg.store)

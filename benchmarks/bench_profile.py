@@ -61,6 +61,7 @@ def main() -> None:
     from furnace_wall.pipeline.config import load_job
     from furnace_wall.pipeline.job import run_job
     from furnace_wall.pipeline.runner import Runner
+    from furnace_wall.pipeline.tuning import tune_driver
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=float, default=60, help="millions of simulated points")
@@ -74,6 +75,7 @@ def main() -> None:
     cfg = dataclasses.replace(cfg, store=str(WORK / f"profile-{points // 1_000_000}M.zarr"),
                               methods=tuple(args.methods.split(",")))
     runs = []
+    tune_driver(None)  # as the command line does
     with Runner(None, workers=args.workers) as runner:
         cpu = runner.client.run(time.process_time)  # a worker's CPU seconds so far
         for r in range(args.repeats):

@@ -72,6 +72,7 @@ def main() -> None:
     from furnace_wall.pipeline.config import load_job
     from furnace_wall.pipeline.job import run_job
     from furnace_wall.pipeline.runner import Runner
+    from furnace_wall.pipeline.tuning import tune_driver
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=float, default=20, help="millions of simulated points")
@@ -101,6 +102,7 @@ def main() -> None:
     stage_times: list[dict[str, float]] = []
     stats: dict = {}
     gauge_before = machine_gauge()
+    tune_driver(None)  # as the command line does
     with Runner(None, workers=args.workers) as runner:
         for _ in range(args.repeats):
             clear_store(cfg.store)
@@ -157,6 +159,7 @@ def each_method(args: argparse.Namespace) -> None:
     from furnace_wall.pipeline.config import load_job
     from furnace_wall.pipeline.job import run_job
     from furnace_wall.pipeline.runner import Runner
+    from furnace_wall.pipeline.tuning import tune_driver
 
     methods = list(dict.fromkeys(["nominal", *args.each.split(",")]))
     points = int(args.points * 1_000_000)
@@ -166,6 +169,7 @@ def each_method(args: argparse.Namespace) -> None:
     times: dict[str, list[float]] = {m: [] for m in methods}
     stages: dict[str, list[dict[str, float]]] = {m: [] for m in methods}
     gauge_before = machine_gauge()
+    tune_driver(None)  # as the command line does
     with Runner(None, workers=args.workers) as runner:
         for round_ in range(args.repeats + 1):   # round 0 warms the workers up, not counted
             for m in methods:

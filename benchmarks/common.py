@@ -5,9 +5,7 @@ from __future__ import annotations
 import json
 import os
 import platform
-import resource
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,10 +27,6 @@ def simulated(points: int, *, seed: int = 11, scale: float = 1.0) -> Path:
         print(f"simulated {points:,} points in {time.perf_counter() - t0:.1f} s -> {out}",
               file=sys.stderr)
     return out
-
-
-def peak_rss_self_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def worker_peak_rss_mb(client: Any) -> dict[str, float]:
@@ -133,7 +127,3 @@ def drop_from_page_cache(paths: list[Path]) -> None:
         finally:
             os.close(fd)
 
-
-def drop_page_cache_hint() -> None:
-    """Reading the files once brings them into the OS cache, as PERFORMANCE.md measured."""
-    subprocess.run(["sync"], check=False)

@@ -28,6 +28,7 @@ def run_preset(preset: str, seed: int, points: int | None, scale: float) -> dict
     from furnace_wall.pipeline.evaluate import evaluate_store
     from furnace_wall.pipeline.job import run_job
     from furnace_wall.pipeline.runner import Runner
+    from furnace_wall.pipeline.tuning import tune_driver
     from furnace_wall.pipeline.simulate import write_simulation
 
     out = WORK / f"table3-{preset}-s{seed}"
@@ -35,6 +36,7 @@ def run_preset(preset: str, seed: int, points: int | None, scale: float) -> dict
     cfg = load_job(str(files.job), env={})
     cfg = dataclasses.replace(cfg, methods=METHODS)
     t0 = time.perf_counter()
+    tune_driver("threads")  # as the command line does
     with Runner("threads") as runner:
         run_job(cfg, runner, force=True)
     seconds = time.perf_counter() - t0

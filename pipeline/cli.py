@@ -72,7 +72,9 @@ def _progress(enabled: bool = True):  # noqa: ANN202
 
 def _runner(scheduler, scheduler_file, workers, progress, report=None):  # noqa: ANN001, ANN202
     from furnace_wall.pipeline.runner import Runner
+    from furnace_wall.pipeline.tuning import tune_driver
 
+    tune_driver(scheduler)  # the command's own process; the library leaves a caller's alone
     return Runner(scheduler, workers=workers, scheduler_file=scheduler_file, progress=progress,
                   performance_report=report)
 

@@ -5,12 +5,16 @@ item, shows a progress bar that follows the tasks as they finish, and returns th
 item order. A task that raises a :class:`~furnace_wall.storage.errors.FurnaceError` (bad input) stops the
 stage: the remaining tasks are cancelled and the error is raised in the caller as it was raised
 in the task, with no retries (Dask retries only lost workers, never data errors).
+
+The pieces are Dask's: ``Client.map`` with futures as the arguments of chained tasks,
+``distributed.as_completed`` for results as they finish, ``Client.cancel(force=True)``, and
+``dask.delayed`` / ``dask.compute`` on the local schedulers. Using a runner does not change the
+caller's process: the command line tunes its own (:mod:`furnace_wall.pipeline.tuning`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import functools
 import importlib.util
 import logging
@@ -22,6 +26,12 @@ from typing import Any, Protocol
 
 import dask
 
+from furnace_wall.pipeline.tuning import (
+    LOCAL_CLUSTER_CONFIG,
+    WORKER_ENV,
+    worker_log_level,
+    worker_pre_spawn_env,
+)
 from furnace_wall.storage.errors import FurnaceError
 
 log = logging.getLogger(__name__)
@@ -29,97 +39,6 @@ log = logging.getLogger(__name__)
 LOCAL_SCHEDULERS = ("sync", "threads")
 #: how long a cancelled group waits, at most, for its tasks that had started to end
 CANCEL_WAIT_S = 60.0
-
-#: the environment of a local cluster's workers: one single-threaded worker a core, so neither
-#: numba (the nanny does not limit it) nor Zarr's codec pool (six threads by default) may start
-#: more threads. Zarr's pool let each worker take up to 1.45 cores: two workers oversubscribed
-#: the two cores, and the 20 M point run on 2 workers took 9.3 s against 9.0 s with one codec
-#: thread (1 worker: 14.2 s and 14.4 s).
-WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "ZARR_THREADING__MAX_WORKERS": "1"}
-
-
-#: glibc's malloc settings in the workers, set before they start. Dask's nanny sets
-#: MALLOC_TRIM_THRESHOLD_=65536 so that workers hand freed memory back at once, which also turns
-#: off glibc's dynamic thresholds and leaves the mmap threshold at 128 KiB: every array a task
-#: allocates is then fresh pages to fault in and zero (the circle fits of the 20 M point furnace
-#: took 2.69 s instead of 2.15 s). Even at glibc's highest mmap threshold (32 MiB) the largest
-#: arrays of a task (an ingest task's PTX bytes, ~63 MB, and its float64 points; a band's map
-#: blocks) were mapped afresh by every task, and the kernel zeroed their huge pages: 5 % of all
-#: CPU time of a 60 M point run (``perf``), more on a VM whose host reclaims the guest's free
-#: pages, where a page freed for more than ~2 s costs ~10x as much to touch again. So a worker
-#: keeps what it allocates: one arena (its threads are one compute thread and Zarr's I/O and
-#: codec threads), no mmap, no trimming; the pages are reused task after task. 60 M points on 2
-#: workers, alternating, 3 rounds of 2 warm runs: 11.25 -> 10.80 s median, each worker's system
-#: time 1.9 -> 1.4 s, peak RSS 466 MB a worker.
-WORKER_MALLOC = {"MALLOC_ARENA_MAX": "1", "MALLOC_MMAP_MAX_": "0",
-                 "MALLOC_TRIM_THRESHOLD_": "4294967296", "MALLOC_TOP_PAD_": "268435456"}
-
-
-#: a local cluster's housekeeping, set for its scheduler, nannies and workers: Dask's defaults
-#: wake every event loop every 20 ms (the tick), read /proc every 0.5 s (the system monitor) and
-#: every 0.1 s (the memory monitor), and sample the worker threads' stacks every 10 ms (the
-#: profiler, which only the dashboard and ``--performance-report`` show): an idle two-worker
-#: cluster took 0.28 s of CPU a worker and 0.45 s in the driver every 10 s, 0.04 and 0.10 with
-#: these (which only make the dashboard's resource plots coarser)
-LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
-    "distributed.admin.tick.interval": "500ms",
-    "distributed.admin.system-monitor.interval": "5s",
-    "distributed.worker.memory.monitor-interval": "1s",
-    "distributed.worker.profile.enabled": False,
-}
-
-
-#: glibc's mallopt() parameter (malloc.h) of each of WORKER_MALLOC's environment variables
-_MALLOPT_PARAM = {"MALLOC_ARENA_MAX": -8, "MALLOC_MMAP_MAX_": -4, "MALLOC_TRIM_THRESHOLD_": -1,
-                  "MALLOC_TOP_PAD_": -2}
-
-
-def keep_freed_memory() -> bool:
-    """Give this process (the driver, or the only process of a local scheduler) the workers'
-    malloc settings (:data:`WORKER_MALLOC`), through glibc's ``mallopt``: freed arrays are
-    kept for the next ones instead of being handed back and faulted in again (the map frame of
-    the fits' 1.2 M point sample, in the driver, took 109 ms a run on fresh pages and 8 ms on
-    reused ones; the 60 M point run's median moved within the machine's noise). False where the
-    C library is not glibc (nothing is changed)."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    # mallopt takes an int: the trim threshold at its largest
-    return all(mallopt(ctypes.c_int(_MALLOPT_PARAM[name]), ctypes.c_int(min(int(v), 2**31 - 1))) == 1
-               for name, v in WORKER_MALLOC.items())
-
-
-def worker_pre_spawn_env() -> dict[str, Any]:
-    """Dask's pre-spawn environment of nanny workers with :data:`WORKER_MALLOC` in it."""
-    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
-    env.update(WORKER_MALLOC)
-    return env
-
-
-def _quiet_distributed() -> None:
-    """Dask's ``distributed`` logger at the root logger's level (INFO at the lowest).
-
-    distributed sets its own logger to INFO when it is imported, so the scheduler and nannies
-    of a local cluster (in this process) wrote some fifty INFO lines to stderr on every run,
-    even when the command then reported bad input in the one line it promises; ``furnace -v``
-    (root at INFO) still shows them."""
-    root = logging.getLogger().getEffectiveLevel()
-    logging.getLogger("distributed").setLevel(max(root, logging.INFO))
-
-
-def _worker_log_level() -> int:
-    """A local cluster's workers log at ERROR with ``-v`` (root at INFO or lower), else only
-    CRITICAL: a task that raises is logged by its worker with its traceback ("Compute
-    Failed"), on top of the one-line error the command reports for bad input; the exception
-    reaches the driver either way."""
-    return logging.ERROR if logging.getLogger().getEffectiveLevel() <= logging.INFO else (
-        logging.CRITICAL)
-
-
-def _numba_single_thread() -> None:
-    os.environ["NUMBA_NUM_THREADS"] = "1"
 
 
 class Runner:
@@ -159,13 +78,12 @@ class Runner:
         self.performance_report = performance_report
         self.client: Any = None
         self.cluster: Any = None
-        #: Dask tasks submitted so far (each ~2 ms of scheduling on a local cluster)
+        #: Dask tasks submitted so far (each costs the scheduler time: the run reports them)
         self.tasks = 0
         self._stack = contextlib.ExitStack()
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> Runner:
-        keep_freed_memory()
         if self.scheduler in LOCAL_SCHEDULERS:
             return self
         local = not self.scheduler_file and (not self.scheduler or self.scheduler == "local")
@@ -175,7 +93,6 @@ class Runner:
                                "bokeh: pip install 'furnace-wall[dashboard]'")
         from distributed import Client, LocalCluster
 
-        _quiet_distributed()
         if self.scheduler_file:
             self.client = Client(scheduler_file=self.scheduler_file)
         elif not local:
@@ -189,7 +106,7 @@ class Runner:
             with dask.config.set(config):
                 self.cluster = LocalCluster(
                     n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                    env=dict(WORKER_ENV), silence_logs=_worker_log_level(),
+                    env=dict(WORKER_ENV), silence_logs=worker_log_level(),
                 )
                 self.client = Client(self.cluster)
         self._stack.callback(self._close)
@@ -246,8 +163,10 @@ class Runner:
         return Pending(self, label, fn, list(items), args, kwargs, priority=priority)
 
     def _wait_ended(self, keys: set[Any], timeout_s: float = CANCEL_WAIT_S) -> None:
-        """Wait until no worker runs any of ``keys`` (a cancelled task that had started runs
-        to its end on its worker)."""
+        """Wait until no worker runs any of ``keys``.
+
+        Home-made because Dask has no wait for it: a cancelled task that had started runs to
+        its end on its worker, and a stage's tasks write to the store."""
         assert self.client is not None
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -297,6 +216,9 @@ class Pending:
         self._bound = _Bound(fn, args, kwargs)
         self._token = uuid.uuid4().hex[:8]
         self._futures: list[Any] = []
+        self._index: dict[Any, int] = {}  # a future's key -> its item's index
+        #: Dask's as_completed over every future of the group, fed as items are added
+        self._finished: Any = None
         self._results: list[Any] = []
         self._seen: set[int] = set()
         self._got: dict[int, Any] = {}
@@ -354,9 +276,19 @@ class Pending:
             args = [items[lo:hi]]
             if after is not None:
                 args.append([None if a is None else self._futures[a] for a in after[lo:hi]])
-            self._futures += r.client.map(self._bound, *args, pure=False, retries=0,
-                                          priority=self.priority, key=keys)
+            futures = r.client.map(self._bound, *args, pure=False, retries=0,
+                                   priority=self.priority, key=keys)
+            self._index.update((f.key, first + lo + j) for j, f in enumerate(futures))
+            self._futures += futures
+            self._as_completed().update(futures)
             lo = hi
+
+    def _as_completed(self) -> Any:
+        if self._finished is None:
+            from distributed import as_completed
+
+            self._finished = as_completed(with_results=True, raise_errors=True)
+        return self._finished
 
     def completed(self) -> Iterator[tuple[int, Any]]:
         """(item index, result) of every task not yet yielded, as they finish."""
@@ -369,16 +301,10 @@ class Pending:
                     self._seen.add(i)
                     yield i, res
             return
-        from distributed import as_completed
-
-        index = {f.key: i for i, f in enumerate(self._futures)}
-        todo = [f for i, f in enumerate(self._futures) if i not in self._seen]
         try:
-            for fut in as_completed(todo):
-                if fut.status == "error":
-                    fut.result()  # raises the task's own exception
-                i = index[fut.key]
-                res = fut.result()
+            # raises a failed task's own exception; yields the tasks added while it iterates
+            for fut, res in self._as_completed():
+                i = self._index[fut.key]
                 self._seen.add(i)
                 self._got[i] = res
                 self._advance()
@@ -408,7 +334,7 @@ class Pending:
         if self.runner.client is not None:
             left = [f for f in self._futures if not f.done()]
             if left:
-                self.runner.client.cancel(left)
+                self.runner.client.cancel(left, force=True)
                 self.runner._wait_ended({f.key for f in left})
         self._close()
 
@@ -426,11 +352,10 @@ def _executing_keys(dask_worker: Any) -> list[Any]:
 class _Bound:
     """``fn(item, *args, **kwargs)`` as a callable of the item alone.
 
-    A stage's constant arguments (plans, every method's reference parameters: nested lists of
-    thousands of floats) travel inside it: Dask pickles the one object once for all the tasks
-    that share it and never walks it looking for collections or futures, where arguments given
-    task by task are walked for every task (0.6 s of the driver for a four-method raster stage
-    on the local schedulers).
+    Home-made because Dask walks every task's arguments for collections and futures: a stage's
+    constant arguments (plans, every method's reference parameters: nested lists of thousands
+    of floats) travel inside it instead, pickled once for all the tasks that share it (driver
+    CPU time in ``benchmarks/bench_profile.py``).
     """
 
     __slots__ = ("fn", "args", "kwargs")
@@ -451,32 +376,36 @@ class _Bound:
 def _compute_local(scheduler: str | None, fn: Callable[..., Any], items: list[Any],
                    advance: Callable[[], None], after: list[int | None] | None = None,
                    earlier: Sequence[Any] = ()) -> list[Any]:
-    from dask.base import get_scheduler
+    """``fn(item)`` of every item (``fn(item, result before)`` with ``after``) as delayed calls
+    on Dask's local scheduler ``scheduler``; ``advance()`` after every task."""
     from dask.callbacks import Callback
 
-    # a plain graph of argument-free calls: Dask walks a delayed call's arguments, and a tile
-    # job's lists and arrays were traversed item by item (1.8 s of a 20 M point run); with
-    # ``after``, a call takes the result of another (a key here, or one of ``earlier``'s, the
-    # group's results so far, wrapped so that Dask passes it as it is)
+    # each item, and a result of ``earlier`` (the group's results so far), is bound into the
+    # called function, not given as an argument, which Dask would walk looking for collections
+    # (a tile job's lists and arrays, item by item: ``benchmarks/bench_profile.py``, driver CPU)
     token = uuid.uuid4().hex[:8]
     first = len(earlier)
-    keys = [f"local-{token}-{i}" for i in range(len(items))]
-    graph: dict[str, Any] = {}
-    for i, (k, item) in enumerate(zip(keys, items, strict=True)):
+    calls: list[Any] = []
+    for i, item in enumerate(items):
+        key = f"local-{token}-{i}"
         call = functools.partial(fn, item)
         a = None if after is None else after[i]
-        if a is None:
-            graph[k] = (call,) if after is None else (call, None)
+        if after is None:
+            calls.append(dask.delayed(call, pure=False)(dask_key_name=key))
+        elif a is None:
+            calls.append(dask.delayed(functools.partial(call, None), pure=False)(
+                dask_key_name=key))
         elif a >= first:
-            graph[k] = (call, keys[a - first])
+            calls.append(dask.delayed(call, pure=False)(calls[a - first], dask_key_name=key))
         else:
-            graph[k] = (functools.partial(call, earlier[a]),)
+            calls.append(dask.delayed(functools.partial(call, earlier[a]), pure=False)(
+                dask_key_name=key))
 
     class _Tick(Callback):
         def _posttask(self, key, result, dsk, state, worker_id):  # noqa: ANN001
             advance()
 
-    get = get_scheduler(scheduler=scheduler)
     with _Tick():
-        results = get(graph, keys)
+        # the graph as built: Dask's optimisation would fuse a chain's links into one task
+        results = dask.compute(*calls, scheduler=scheduler, optimize_graph=False)
     return list(results)

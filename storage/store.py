@@ -282,10 +282,6 @@ class FurnaceStore:
         stages[stage] = dict(info or {})
         self.root.attrs["stages"] = stages
 
-    def clear_stages(self, names: Sequence[str]) -> None:
-        stages = {k: v for k, v in self.stages().items() if k not in names}
-        self.root.attrs["stages"] = stages
-
     # ------------------------------------------------------------------ points
     def create_points(
         self,

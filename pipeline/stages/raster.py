@@ -329,13 +329,6 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
     return info, Tail(pyramids, store)
 
 
-def run_raster(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> dict[str, Any]:
-    """The whole stage (``start_raster`` and its pyramid/quicklook tasks)."""
-    info, tail = start_raster(cfg, store, runner)
-    tail.wait()
-    return info
-
-
 def _band_item(item: tuple[int, list[str], list[int], list[int]], store_url: str,
                methods: list[str], plan: RasterPlan) -> dict[str, int]:
     b, keys, starts, ns = item

@@ -369,13 +369,6 @@ class Writes:
         return self.pieces[lo:hi]
 
 
-def run_sections(cfg: JobConfig, store: FurnaceStore, runner: Runner) -> SectionSummary:
-    """The whole stage (``start_sections`` and its writes)."""
-    summary, writes = start_sections(cfg, store, runner)
-    writes.wait()
-    return summary
-
-
 def start_sections(cfg: JobConfig, store: FurnaceStore,
                    runner: Runner) -> tuple[SectionSummary, Writes]:
     """Slice what the ingest stage did not, lay out and create the CSR arrays; returns the

@@ -97,7 +97,7 @@ def test_check_catches_a_wrong_option():
 
 
 def test_deployed_workers_get_the_local_clusters_malloc_thresholds():
-    from furnace_wall.pipeline.runner import WORKER_MALLOC
+    from furnace_wall.pipeline.tuning import WORKER_MALLOC
 
     cfg = yaml.safe_load((DEPLOY / "dask" / "furnace.yaml").read_text())
     env = cfg["distributed"]["nanny"]["pre-spawn-environ"]

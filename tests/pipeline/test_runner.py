@@ -94,7 +94,7 @@ def test_chained_items_take_the_result_of_the_one_before(runner):
 def _worker_environment() -> dict[str, str | None]:
     import os
 
-    from furnace_wall.pipeline.runner import WORKER_MALLOC
+    from furnace_wall.pipeline.tuning import WORKER_MALLOC
 
     names = ("NUMBA_NUM_THREADS", "ZARR_THREADING__MAX_WORKERS", *WORKER_MALLOC)
     return {k: os.environ.get(k) for k in names}
@@ -122,7 +122,7 @@ def test_local_workers_are_single_threaded_and_keep_freed_memory():
     arrays for the next task: a 100 MB array (larger than glibc's highest mmap threshold) freed
     and allocated again is not faulted in again (with Dask's 64 KiB trim threshold, or glibc's
     defaults, every such array is fresh pages)."""
-    from furnace_wall.pipeline.runner import WORKER_MALLOC
+    from furnace_wall.pipeline.tuning import WORKER_MALLOC
 
     with Runner(None, workers=1) as r:
         env = r.client.run(_worker_environment)
@@ -154,7 +154,7 @@ def test_local_cluster_housekeeping_is_light_and_the_profiler_on_for_a_report(tm
     ticks, monitors and profiler took ~3 % of a core a worker on an idle cluster); a
     performance report needs the profiler, so it stays on then; the caller's own config is
     left as it was."""
-    from furnace_wall.pipeline.runner import LOCAL_CLUSTER_CONFIG
+    from furnace_wall.pipeline.tuning import LOCAL_CLUSTER_CONFIG
 
     before = _housekeeping()
     with Runner(None, workers=1) as r:
@@ -182,14 +182,38 @@ def test_a_performance_report_without_bokeh_is_a_clear_error(monkeypatch, tmp_pa
     assert not (tmp_path / "report.html").exists()
 
 
-def test_the_driver_keeps_freed_memory_too():
-    """A runner gives its own process the workers' malloc settings: on the local schedulers
-    every task runs here, and on a cluster the driver's own arrays (the fits' sample in the map
-    frame) were fresh pages each time."""
-    from furnace_wall.pipeline.runner import keep_freed_memory
+def test_the_command_lines_driver_keeps_freed_memory_too():
+    """The command line gives its own process the workers' malloc settings: on the local
+    schedulers every task runs there, and on a cluster the driver's own arrays (the fits' sample
+    in the map frame) were fresh pages each time."""
+    from furnace_wall.pipeline.tuning import keep_freed_memory
 
-    with Runner("sync"):
-        first, second = _faults_of_two_arrays(100_000_000)
     assert keep_freed_memory()
+    first, second = _faults_of_two_arrays(100_000_000)
     assert first > 0
     assert second <= first // 10, (first, second)
+
+
+def test_using_a_runner_leaves_the_callers_process_alone(monkeypatch):
+    """A library user's process keeps its malloc settings and its loggers' levels: only the
+    command line tunes the process it runs in."""
+    import logging
+
+    from furnace_wall.pipeline import cli, tuning
+
+    calls = []
+    monkeypatch.setattr(tuning, "keep_freed_memory", lambda: calls.append("malloc"))
+    monkeypatch.setattr(tuning, "quiet_distributed", lambda: calls.append("logger"))
+    dist = logging.getLogger("distributed")
+    monkeypatch.setattr(dist, "level", logging.DEBUG)
+    for scheduler in ("sync", "threads", None):
+        with Runner(scheduler, workers=1) as r:
+            assert r.map("sq", slow_square, [3], 0.0) == [9]
+    assert calls == []
+    assert dist.level == logging.DEBUG
+    with cli._runner("sync", None, None, None):
+        pass
+    assert calls == ["malloc"]
+    with cli._runner(None, None, 1, None):
+        pass
+    assert calls == ["malloc", "malloc", "logger"]

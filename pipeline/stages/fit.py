@@ -27,7 +27,7 @@ import numpy as np
 
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.runner import Runner
-from furnace_wall.pipeline.stages.sections import Pieces, Writes, gather_rows
+from furnace_wall.pipeline.stages.staging import Pieces, StagedSections, gather_rows
 from furnace_wall.storage.errors import FurnaceError
 from furnace_wall.storage.store import FurnaceStore, SectionLayout, from_stored
 from furnace_wall.tasks.axis import fit_axis
@@ -131,7 +131,7 @@ def fit_reference(method: str, sample: tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
-            staged: Writes | None = None) -> dict[str, Any]:
+            staged: StagedSections | None = None) -> dict[str, Any]:
     """The stage; ``staged``: the sections stage's writes, not yet done (a fresh run), whose
     staged tiles the circle tasks read, started once the circle tasks are."""
     lay = store.section_layout()

@@ -23,7 +23,7 @@ pass from scratch once every task has ended, since every later scan's number cha
 With ``slicing`` (every job that goes on to the sections stage), an ingest task also parses the
 halo columns its tile needs (``furnace_wall.tasks.slicing.tile_block_range``: one column before, two after),
 slices its columns' wireframe while the points are in memory and stages the tile for the
-sections stage (``furnace_wall.pipeline.stages.sections.stage_tile``), which then never reads ``points/``.
+sections stage (``furnace_wall.pipeline.stages.staging.stage_tile``), which then never reads ``points/``.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import numpy as np
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.plancheck import check_disjoint
 from furnace_wall.pipeline.runner import Runner
-from furnace_wall.pipeline.stages.sections import TileJob, sections_origin, stage_tile
+from furnace_wall.pipeline.stages.staging import TileJob, sections_origin, stage_tile
 from furnace_wall.storage import ptx
 from furnace_wall.storage.errors import PTXFormatError
 from furnace_wall.storage.ptx import (
@@ -83,7 +83,7 @@ class ChunkJob:
     """One ingest task: chunk ``chunk`` of scan ``plan.k``, read as columns [lo, hi) (the chunk
     plus the slicing halo) from the byte offsets of columns lo..hi (``column_offsets``: the task
     parses them in pieces as they are read); with ``sections_origin`` (the store's,
-    ``furnace_wall.pipeline.stages.sections.sections_origin``), it also stages its sections tile."""
+    ``furnace_wall.pipeline.stages.staging.sections_origin``), it also stages its sections tile."""
 
     plan: ScanPlan
     chunk: int

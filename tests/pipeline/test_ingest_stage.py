@@ -84,7 +84,7 @@ def test_a_lost_staged_tile_is_sliced_again(job, tmp_path):
 def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
     """A piece staged as float64 world metres (the previous staging, left by an interrupted
     run) gives the same sections bit for bit; one staged from another origin is converted."""
-    from furnace_wall.pipeline.stages.sections import _staged_offsets, sections_origin
+    from furnace_wall.pipeline.stages.staging import _staged_offsets, sections_origin
     from furnace_wall.storage.store import from_stored, to_stored
 
     ref = dataclasses.replace(job, store=str(tmp_path / "ref.zarr"))

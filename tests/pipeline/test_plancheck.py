@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from furnace_wall.pipeline.plancheck import PlanError, check_disjoint
-from furnace_wall.pipeline.stages.sections import Piece, split_pieces
+from furnace_wall.pipeline.stages.sections import split_pieces
+from furnace_wall.pipeline.stages.staging import Piece
 
 
 def test_whole_disjoint_chunks_pass():

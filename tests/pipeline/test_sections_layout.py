@@ -6,7 +6,8 @@ import pickle
 
 import numpy as np
 
-from furnace_wall.pipeline.stages.sections import Piece, Pieces, TileJob, TileResult, layout, split_pieces
+from furnace_wall.pipeline.stages.sections import layout, split_pieces
+from furnace_wall.pipeline.stages.staging import Piece, Pieces, TileJob, TileResult
 
 
 def naive_layout(results, jobs):

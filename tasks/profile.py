@@ -17,12 +17,8 @@ from typing import Any
 
 import numpy as np
 
-SEGMENT_TYPES = ("cylinder", "cone", "torus")
-_PARAMS = {
-    "cylinder": ("radius",),
-    "cone": ("radius_bottom", "radius_top"),
-    "torus": ("center_z", "center_r", "tube_radius", "sign"),
-}
+from furnace_wall.tasks.kinds import KIND_PARAMS as _PARAMS
+from furnace_wall.tasks.kinds import SEGMENT_TYPES, SegmentKind
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,9 +53,9 @@ class Segment:
         """R(z) and dR/dz (metres, unitless) of this segment's surface, extended past its range."""
         z = np.asarray(z, dtype=np.float64)
         p = self.params
-        if self.type == "cylinder":
+        if self.type == SegmentKind.CYLINDER:
             return np.full_like(z, p["radius"]), np.zeros_like(z)
-        if self.type == "cone":
+        if self.type == SegmentKind.CONE:
             slope = (p["radius_top"] - p["radius_bottom"]) / (self.z_max - self.z_min)
             return p["radius_bottom"] + slope * (z - self.z_min), np.full_like(z, slope)
         a, zc, rc, s = p["tube_radius"], p["center_z"], p["center_r"], p["sign"]

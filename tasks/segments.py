@@ -76,6 +76,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from furnace_wall.tasks._jit import ngjit
+from furnace_wall.tasks.kinds import SegmentKind
 from furnace_wall.tasks.profile import Segment
 
 __all__ = ["segment_profile"]
@@ -439,7 +440,7 @@ def _slope(fit: _Fit, z: float) -> float:
     return float(_arc_slope(fit.coef, z))
 
 
-_KIND_OF_TYPE = {"cylinder": "const", "cone": "line", "torus": "arc"}
+_KIND_OF_TYPE = {SegmentKind.CYLINDER: "const", SegmentKind.CONE: "line", SegmentKind.TORUS: "arc"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -576,10 +577,10 @@ class _Segmenter:
         line = self.fit(a, b, "line")
         if line is None:
             const = self.fit(a, b, "const")
-            return None if const is None else ("cylinder", const)
+            return None if const is None else (SegmentKind.CYLINDER, const)
         arc = self.fit(a, b, "arc")
         if arc is not None and self._is_torus(line, arc, a, b):
-            return "torus", arc
+            return SegmentKind.TORUS, arc
         sign = self._bends(a, b, line)
         if sign != 0.0:
             best = None
@@ -597,12 +598,12 @@ class _Segmenter:
                 m = self.w[a:b] > 0
                 fit = _Fit("arc", coef, float(self.w[a:b] @ (e * e)), float(e[m] @ e[m]),
                            int(m.sum()))
-                return "torus", fit
+                return SegmentKind.TORUS, fit
         if abs(line.coef[1]) <= prm.cylinder_slope:
             const = self.fit(a, b, "const")
             assert const is not None
-            return "cylinder", const
-        return "cone", line
+            return SegmentKind.CYLINDER, const
+        return SegmentKind.CONE, line
 
     def _is_torus(self, line: _Fit, arc: _Fit, a: int, b: int) -> bool:
         """Piece-local torus test: the arc fits much better than a line or a broken line."""
@@ -817,11 +818,11 @@ class _Segmenter:
                 d, chi = self.merge_cost(cuts, k)
                 ok = d <= 0.5 * prm.tol or chi <= prm.significance
                 lt, rt = self.piece(cuts, k - 1), self.piece(cuts, k)
-                if not ok and lt is not None and rt is not None and "torus" not in (lt[0], rt[0]):
+                if not ok and lt is not None and rt is not None and SegmentKind.TORUS not in (lt[0], rt[0]):
                     # two straight pieces: merge when their border is no break (step 2's test)
                     # or when both are cylinders of about the same radius
                     ok = not self.is_break(cuts[k - 1], cuts[k], cuts[k + 1]) or (
-                        lt[0] == rt[0] == "cylinder"
+                        lt[0] == rt[0] == SegmentKind.CYLINDER
                         and abs(lt[1].coef[0] - rt[1].coef[0]) <= prm.tol)
                 if ok and (best is None or d < best[0]):
                     best = (d, k)
@@ -845,9 +846,9 @@ class _Segmenter:
                     lt, rt = self.piece(cuts, k - 1), self.piece(cuts, k)
                     if lt is None or rt is None:
                         continue
-                if lt is not None and rt is not None and "torus" in (lt[0], rt[0]):
+                if lt is not None and rt is not None and SegmentKind.TORUS in (lt[0], rt[0]):
                     join = None
-                    if (lt[0] == "torus") != (rt[0] == "torus"):
+                    if (lt[0] == SegmentKind.TORUS) != (rt[0] == SegmentKind.TORUS):
                         join = self.tangent_join(cuts, k, lt, rt)
                     if join is not None:
                         best = self.cut_at(join[0], a, b)
@@ -923,7 +924,7 @@ class _Segmenter:
 
         Returns (tangent height, arc (zc, rc, tube, sign)), or None when tangency fits
         significantly worse than a free line and a free arc (then the join is a corner)."""
-        arc_above = rt[0] == "torus"
+        arc_above = rt[0] == SegmentKind.TORUS
         sign = (rt[1] if arc_above else lt[1]).coef[3]
         a, j, b = cuts[k - 1], cuts[k], cuts[k + 1]
         key = ("join", a, j, b, arc_above, sign)
@@ -965,7 +966,7 @@ class _Segmenter:
         for k in range(len(cuts) - 1):
             c = self.piece(cuts, k)
             if c is None:  # cannot happen after absorb_short; keep a flat piece
-                c = ("cylinder", _Fit("const", (float(np.median(self.r)),), 0.0, 0.0, 0))
+                c = (SegmentKind.CYLINDER, _Fit("const", (float(np.median(self.r)),), 0.0, 0.0, 0))
             pieces.append(c)
         arcs: dict[int, tuple[float, ...]] = {}
         borders = [float(self.z[0])]
@@ -974,11 +975,11 @@ class _Segmenter:
             j = cuts[k]
             zlo, zhi = float(self.z[j - 1]), float(self.z[j])
             border = 0.5 * (zlo + zhi)
-            if (lt == "torus") != (rt == "torus"):
+            if (lt == SegmentKind.TORUS) != (rt == SegmentKind.TORUS):
                 join = self.tangent_join(cuts, k, pieces[k - 1], pieces[k])
                 if join is not None:
                     border = join[0]
-                    arcs[k if rt == "torus" else k - 1] = join[1]
+                    arcs[k if rt == SegmentKind.TORUS else k - 1] = join[1]
             elif lf.kind != "arc" and rf.kind != "arc":
                 got = self.local_kink(cuts[k - 1], j, cuts[k + 1])
                 if got is not None and got[0] == j:
@@ -1000,11 +1001,11 @@ class _Segmenter:
         out = []
         for k, (typ, fit) in enumerate(pieces):
             z0, z1 = borders[k], borders[k + 1]
-            if typ != "torus":
+            if typ != SegmentKind.TORUS:
                 fit = self.robust_refit(cuts[k], cuts[k + 1], fit)
-            if typ == "cylinder":
+            if typ == SegmentKind.CYLINDER:
                 params = {"radius": float(fit.coef[0])}
-            elif typ == "cone":
+            elif typ == SegmentKind.CONE:
                 params = {"radius_bottom": float(_predict(fit, z0)),
                           "radius_top": float(_predict(fit, z1))}
             else:

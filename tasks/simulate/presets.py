@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from furnace_wall.tasks.frame import AxisFrame
+from furnace_wall.tasks.kinds import SegmentKind
 from furnace_wall.tasks.profile import Segment, profile_radius
 from furnace_wall.tasks.simulate.raycast import WALL, ScannerModel, Scene, cast_scan
 from furnace_wall.tasks.simulate.wall import (
@@ -195,7 +196,7 @@ def _wrap_pi(a: float) -> float:
 def paper_model(preset: str) -> WallModel:
     """The paper preset's wall: cylinder, sine distortion and the 18 patches."""
     radius = PAPER_CIRCUMFERENCE_M / (2.0 * np.pi)
-    seg = Segment("cylinder", 0.0, PAPER_HEIGHT_M, {"radius": radius})
+    seg = Segment(SegmentKind.CYLINDER, 0.0, PAPER_HEIGHT_M, {"radius": radius})
     amp = PAPER_AMPLITUDE_M[preset]
     waves = int(round(PAPER_CIRCUMFERENCE_M / PAPER_WAVELENGTH_M))
     terms = (DistortionTerm(amp, waves, 0.0, PAPER_WAVELENGTH_M, 0.0),) if amp > 0 else ()
@@ -278,10 +279,10 @@ def furnace_segments(scale: float, z_bottom: float) -> tuple[Segment, ...]:
     r1, r3, tube = 5.8 * s, 6.4 * s, 1.0 * s
     z = z_bottom + np.cumsum([0.0, 7.20 * s, 1.10 * s, 13.75 * s, 0.85 * s])
     return (
-        Segment("cylinder", z[0], z[1], {"radius": r1}),
-        Segment("cone", z[1], z[2], {"radius_bottom": r1, "radius_top": r3}),
-        Segment("cylinder", z[2], z[3], {"radius": r3}),
-        Segment("torus", z[3], z[4], {"center_z": z[3], "center_r": r3 - tube,
+        Segment(SegmentKind.CYLINDER, z[0], z[1], {"radius": r1}),
+        Segment(SegmentKind.CONE, z[1], z[2], {"radius_bottom": r1, "radius_top": r3}),
+        Segment(SegmentKind.CYLINDER, z[2], z[3], {"radius": r3}),
+        Segment(SegmentKind.TORUS, z[3], z[4], {"center_z": z[3], "center_r": r3 - tube,
                                       "tube_radius": tube, "sign": 1.0}),
     )
 

@@ -36,6 +36,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from furnace_wall.tasks._jit import ngjit
+from furnace_wall.tasks.kinds import KIND_CODES as _SEGMENT_CODES
+from furnace_wall.tasks.kinds import SEGMENT_TYPES, SegmentKind
 from furnace_wall.tasks.profile import Segment, profile_radius, segments_from_dicts
 
 #: full depth over this fraction of each half-size, a raised-cosine taper beyond
@@ -51,7 +53,6 @@ _AREA_GRID = 800
 #: and volume past it (``area_past_repair_m2``, ``volume_past_repair_m3``), what regions measure
 REPAIR_DEPTH_M = 0.05
 
-_SEGMENT_CODES = {"cylinder": 0, "cone": 1, "torus": 2}
 #: columns of the packed segment array
 SEG_COLS = 8
 #: columns of the packed distortion array: A, n, cos(phi), sin(phi), kz, psi - kz * z0
@@ -486,14 +487,14 @@ def _flatten(seg: np.ndarray, dist: np.ndarray, ztab: np.ndarray, zgrid: np.ndar
     return np.concatenate([head, *parts])
 
 
-_SEGMENT_NAMES = {v: k for k, v in _SEGMENT_CODES.items()}
+_SEGMENT_NAMES = dict(enumerate(SEGMENT_TYPES))
 
 
 def _segment_params(row: np.ndarray) -> dict[str, float]:
     kind = _SEGMENT_NAMES[int(row[0])]
-    if kind == "cylinder":
+    if kind == SegmentKind.CYLINDER:
         return {"radius": row[3]}
-    if kind == "cone":
+    if kind == SegmentKind.CONE:
         return {"radius_bottom": row[3], "radius_top": row[4]}
     return {"center_z": row[3], "center_r": row[4], "tube_radius": row[5], "sign": row[6]}
 
@@ -520,9 +521,9 @@ def pack_wall(model: WallModel | Mapping[str, Any]) -> WallArrays:
     for k, sg in enumerate(segs):
         p = sg.params
         curv = 0.0
-        if sg.type == "cylinder":
+        if sg.type == SegmentKind.CYLINDER:
             vals = (p["radius"], 0.0, 0.0, 0.0)
-        elif sg.type == "cone":
+        elif sg.type == SegmentKind.CONE:
             vals = (p["radius_bottom"], p["radius_top"], 0.0, 0.0)
         else:
             vals = (p["center_z"], p["center_r"], p["tube_radius"], p["sign"])

@@ -74,6 +74,10 @@ from typing import Any
 import numpy as np
 
 from furnace_wall.tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks.kinds import CONE as _CONE
+from furnace_wall.tasks.kinds import CYLINDER as _CYLINDER
+from furnace_wall.tasks.kinds import TORUS as _TORUS
+from furnace_wall.tasks.kinds import SegmentKind
 from furnace_wall.tasks.profile import Segment
 from furnace_wall.tasks.surfaces.base import ReferenceSurface
 from furnace_wall.tasks.surfaces.revolution import (
@@ -253,7 +257,7 @@ def fit_segment(
     model: _SectionModel | _TorusModel
     model = (
         _TorusModel(segment, x, y, z)
-        if segment.type == "torus"
+        if segment.type == SegmentKind.TORUS
         else _SectionModel(segment, x, y, z)
     )
     p, converged, rms = lm_fit(model, weights, model.initial())
@@ -375,7 +379,7 @@ class _SectionModel:
 
     def __init__(self, segment: Segment, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> None:
         self.segment = segment
-        self.cone = segment.type == "cone"
+        self.cone = segment.type == SegmentKind.CONE
         self.kind = _CONE if self.cone else _CYLINDER
         self.sign = 0.0
         self.z_ref = 0.5 * (segment.z_min + segment.z_max)
@@ -499,7 +503,6 @@ def lm_fit(
     return p, bool(status > 0 and np.all(np.isfinite(p))), rms
 
 
-_CYLINDER, _CONE, _TORUS = 0, 1, 2
 #: iteration cap of the LM solver (MINPACK's default is 100 evaluations per parameter)
 _LM_MAX_ITER = 400
 

@@ -43,15 +43,11 @@ from collections.abc import Sequence
 import numpy as np
 
 from furnace_wall.tasks._jit import ngjit, ngjit_ieee, ngjit_inline
+from furnace_wall.tasks.kinds import CONE, CYLINDER, KIND_CODES
+from furnace_wall.tasks.kinds import KIND_PARAMS as _PARAM_ORDER
 from furnace_wall.tasks.profile import Segment
 
-KIND_CODES = {"cylinder": 0, "cone": 1, "torus": 2}
 TABLE_COLUMNS = ("kind", "z_min", "z_max", "p0", "p1", "p2", "p3", "a_m", "b_m")
-_PARAM_ORDER = {
-    "cylinder": ("radius",),
-    "cone": ("radius_bottom", "radius_top"),
-    "torus": ("center_z", "center_r", "tube_radius", "sign"),
-}
 #: same clamp of z - center_z as ``Segment.radius`` (keeps the torus slope finite at its poles)
 _TORUS_CLAMP = 1.0 - 1e-9
 
@@ -221,9 +217,9 @@ def _torus_rho(zi, zc, rc, tube, sign):  # pragma: no cover - compiled
 def _segment_rho(table, k, zi):  # pragma: no cover - compiled
     """rho and d rho / dz of row k's profile about its own axis at height zi."""
     kind = table[k, 0]
-    if kind == 0.0:
+    if kind == CYLINDER:
         return table[k, 3], 0.0
-    if kind == 1.0:
+    if kind == CONE:
         drho = _cone_slope(table, k)
         return table[k, 3] + drho * (zi - table[k, 1]), drho
     return _torus_rho(zi, table[k, 3], table[k, 4], table[k, 5], table[k, 6])
@@ -371,9 +367,9 @@ def _offset_profile_difference(theta, z, r, table, out):  # pragma: no cover - c
             kind = table[k, 0]
             a = table[k, 7]
             b = table[k, 8]
-            if kind == 0.0:
+            if kind == CYLINDER:
                 _run_cylinder(theta[i:j], r[i:j], out[i:j], table[k, 3], a, b)
-            elif kind == 1.0:
+            elif kind == CONE:
                 drho = _cone_slope(table, k)
                 _run_cone(theta[i:j], z[i:j], r[i:j], out[i:j], table[k, 1], table[k, 3], drho,
                           a, b)

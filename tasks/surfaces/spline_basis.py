@@ -51,6 +51,9 @@ import numpy as np
 from numpy.polynomial import polynomial as P
 
 from furnace_wall.tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks.kinds import CONE, CYLINDER
+from furnace_wall.tasks.kinds import KIND_CODES as _KIND
+from furnace_wall.tasks.kinds import KIND_PARAMS as _PARAM_ORDER
 from furnace_wall.tasks.profile import Segment
 
 TWO_PI = 2.0 * math.pi
@@ -794,12 +797,6 @@ def evaluate_spline(grid: SplineGrid, ctrl: np.ndarray, theta_rad: np.ndarray,
 
 #: columns of a profile table row (one row per segment, bottom to top)
 PROFILE_COLUMNS = ("kind", "z_min", "z_max", "p0", "p1", "p2", "p3", "lin_c0", "lin_c1", "lin_z0")
-_KIND = {"cylinder": 0, "cone": 1, "torus": 2}
-_PARAM_ORDER = {
-    "cylinder": ("radius",),
-    "cone": ("radius_bottom", "radius_top"),
-    "torus": ("center_z", "center_r", "tube_radius", "sign"),
-}
 
 
 def profile_table(segments: Sequence[Segment],
@@ -834,10 +831,10 @@ def _profile_at(tab, z):  # pragma: no cover - compiled
         k += 1
     row = tab[k]
     kind = row[0]
-    if kind == 0.0:
+    if kind == CYLINDER:
         rad = row[3]
         slope = 0.0
-    elif kind == 1.0:
+    elif kind == CONE:
         slope = (row[4] - row[3]) / (row[2] - row[1])
         rad = row[3] + slope * (z - row[1])
     else:

@@ -74,6 +74,7 @@ from typing import Any
 import numpy as np
 
 from furnace_wall.tasks._jit import ngjit, ngjit_inline
+from furnace_wall.tasks.kinds import CONE, CYLINDER
 from furnace_wall.tasks.profile import Segment
 from furnace_wall.tasks.surfaces.base import ReferenceSurface
 from furnace_wall.tasks.surfaces.nominal import FittedSegment, fit_segment, select_segment_points
@@ -174,10 +175,10 @@ def _check_layout(n_strips: int, overlap: float) -> None:
 def _rho(tables, k, j, zi):  # pragma: no cover - compiled
     """rho and d rho / dz of strip k's segment j about its own axis at height zi."""
     kind = tables[k, j, 0]
-    if kind == 0.0:
+    if kind == CYLINDER:
         rho = tables[k, j, 3]
         drho = 0.0
-    elif kind == 1.0:
+    elif kind == CONE:
         drho = (tables[k, j, 4] - tables[k, j, 3]) / (tables[k, j, 2] - tables[k, j, 1])
         rho = tables[k, j, 3] + drho * (zi - tables[k, j, 1])
     else:

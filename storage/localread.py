@@ -2,22 +2,21 @@
 
 A buffered read of bytes the page cache does not hold makes the kernel take a fresh page of
 cache for every 4 KiB, fill it from the disk and copy it again into the reader's buffer. Where
-fresh pages are dear that is most of the read's cost: on the machine of the benchmarks (a VM
-that hands its free memory back to the host, so every page it takes again is faulted in), PTX
-text that is not cached reads at 0.60 GB/s buffered, at 2.6 GB/s straight from the disk into
-the reader's own (reused) buffer with ``O_DIRECT``, and at 7.1 GB/s from the cache (64 MiB
-ranges of a 1.3 GB file, one process). A 446 M point job's 16 GB of PTX do not fit the cache
+fresh pages are dear that is most of the read's cost: on a VM that hands its free memory back
+to the host (every page it takes again is faulted in), text that is not cached reads several
+times faster straight from the disk into the reader's own (reused) buffer with ``O_DIRECT``
+than buffered (``benchmarks/bench_run.py --cold``). A large job's PTX do not fit the cache
 beside its store, so most of them come from the disk on every run.
 
 :class:`RangeReader` therefore reads a range in runs of pages that are all cached or all not,
 at most :data:`DIRECT_BLOCK` bytes each, found with ``mincore`` (which only looks: a
 non-blocking read that misses, ``RWF_NOWAIT``, starts the kernel's read-ahead of the pages it
-missed and measured 1.5-1.7 GB/s on the same reads): a cached run of at least
+missed, slower than the direct reads): a cached run of at least
 :data:`MIN_CACHED_RUN` bytes is copied from the cache, the rest is read with ``O_DIRECT`` in
 whole aligned blocks into the caller's buffer (no second copy, no page of cache). The short
 cached runs go with the direct reads: a file the kernel has partly evicted, page by page, keeps
-a page here and there, and reading around each of them took requests of a few KiB (a chunk of
-such a file: 400 ns a line, against 45 from the cache). A direct read needs the buffer's address congruent to the file
+a page here and there, and reading around each of them takes requests of a few KiB (cold
+reads: ``benchmarks/bench_run.py --cold``). A direct read needs the buffer's address congruent to the file
 offset modulo :data:`ALIGN`, with ``ALIGN`` bytes of slack on both sides; :func:`aligned_buffer`
 makes such buffers. Where any of this is missing (not Linux, a file system without
 ``O_DIRECT``, a buffer not placed for it) the range is read buffered, as any file is, with the

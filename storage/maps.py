@@ -26,9 +26,8 @@ TILE = 256
 #: the maps' codec: lz4 on the float32 bytes as they are. A map is about half NaN (pixels no
 #: point fell in), whose runs lz4 finds as repeats of 4 bytes; the byte shuffle of the other bulk
 #: arrays (``furnace_wall.storage.store.BULK_CODECS``) splits each NaN into 4 bytes of 4 planes and the noisy
-#: low bytes of the differences in between break the runs. Chunks of the 446 M point furnace's
-#: map (49 % finite), one codec thread: 0.675 of the raw size against 0.790, decoded at 2.09
-#: against 1.28 GB/s, encoded at 0.43 against 0.49; a 258 MB band written in 0.93 against 0.92 s
+#: low bytes of the differences in between break the runs: smaller chunks, decoded faster
+#: (the tile server's reads: ``benchmarks/bench_tiles.py``)
 MAP_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.noshuffle),)
 
 

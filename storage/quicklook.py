@@ -263,8 +263,8 @@ def quicklook_png(
 ) -> bytes:
     """The quicklook of ``diff_m`` (see ``render_quicklook``) as PNG bytes.
 
-    zlib level 1: a 2000 px picture of a map comes out ~15 % larger than at the default level 6
-    and is written in a third of the time (0.15 s against 0.45 s).
+    zlib level 1: a picture of a map comes out a little larger than at the default level 6
+    and is written in a fraction of the time.
     """
     ql = render_quicklook(diff_m, z_min_m=z_min_m, z_max_m=z_max_m, vmax_m=vmax_m, title=title)
     buf = io.BytesIO()

@@ -447,9 +447,8 @@ def _fit_plane(x, y, sx, sy, ix, iy, gx, gy, gr, plane_id, seed, band, iteration
 _SECTORS = 36
 _SECTOR_ROUNDS = 6
 #: points of a plane the sector refinement uses at most (every k-th): ~110 a sector for its
-#: median. On the 20 M point furnace (457 planes) 4096 instead of 8192 moved the plane centres
-#: 0.24 mm at the 95th percentile, left their distance to the true axis as it was (RMS 6.11 ->
-#: 6.13 mm, median 0.89 -> 0.85 mm) and halved the refinement (0.31 -> 0.16 s)
+#: median, enough that the plane centres' distance to the true axis does not grow, for half
+#: the time of twice as many (the circles tasks' time: ``benchmarks/bench_profile.py``)
 _SECTOR_POINTS = 4096
 
 

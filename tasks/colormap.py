@@ -3,8 +3,8 @@
 A diverging map of 257 levels (so 0 has its own entry) built once from five colour stops,
 blue (-vmax) -> cyan -> green (0) -> yellow -> red (+vmax), linearly interpolated; values past
 +-vmax take the end colours; NaN is fully transparent. ``colorize`` quantises a difference to its
-level and copies the entry (one numba pass: about 0.3 ms for a 256 x 256 tile, far under the tile
-server's 5 ms budget).
+level and copies the entry (one numba pass, far under the tile server's budget a tile:
+``benchmarks/bench_tiles.py``).
 """
 
 from __future__ import annotations

@@ -631,7 +631,7 @@ def _band_order(theta, z, n_theta, n_z, z_min_m, rows_per_m, cols_per_rad, band_
     """band[i], pix[i] of every point (band -1 when off the map); counts per band."""
     n_bands = counts.shape[0]
     # bands are whole chunks of a power of two columns: a shift, not a 64-bit division by a
-    # number the compiler cannot see, which was half of this loop (17.5 -> 8.5 ns a point)
+    # number the compiler cannot see, which would be half of this loop
     shift = 0
     while (1 << shift) < band_cols:
         shift += 1
@@ -777,9 +777,9 @@ def band_strips(n_z: int, width: int) -> np.ndarray:
     STRIP) (the last strip padded).
 
     A scan's column climbs the wall, so the points of a tile come to a band a row apart at
-    nearly one column: in a row-major block each lands on a page of its own (a 15 758 x 4096
-    band of the 446 M point furnace: 22 ns a point), in strips 64 bytes after the last one
-    (7.7 ns); back to rows (``strips_to_block``) takes 0.05 s for the 258 MB."""
+    nearly one column: in a row-major block each lands on a page of its own, in strips 64
+    bytes after the last one; going back to rows (``strips_to_block``) costs little beside
+    that (the raster stage's time: ``benchmarks/bench_run.py``)."""
     return np.full((-(-int(width) // STRIP), int(n_z), STRIP), np.nan, dtype=np.float32)
 
 

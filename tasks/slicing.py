@@ -499,8 +499,8 @@ def slice_grid(
     f2 = f * f
     b0 = c0 - start
     if nb.get_num_threads() == 1:
-        # one thread (a Dask worker's): one pass, each column written once (a 1.66 M point
-        # tile 60 -> 30-33 ms against the two passes); the outputs start at half the grid
+        # one thread (a Dask worker's): one pass, each column written once (faster than the
+        # two passes: ``benchmarks/bench_ingest.py``); the outputs start at half the grid
         # points (the simulated furnaces give 30-50 %) and grow when a tile gives more
         out_xyz, out_plane, out_col, n, bad_i = _slice_sequential(
             arr, b0, c0, n_owned, total, h, inv_h, f2, n_owned * rows // 2 + 1024, o)

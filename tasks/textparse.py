@@ -665,7 +665,7 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off,
                        open_end):  # pragma: no cover
     """Parse ``n_lines`` point lines of ``n_values`` values each, to world coordinates; with
     ``off`` of n_lines rows, also to float32 offsets from ``o``, and xyz then ``o + off``, or
-    to the offsets alone where ``xyz`` has no rows (a 4 MB piece 34.0 -> 30.1 ns a line).
+    to the offsets alone where ``xyz`` has no rows.
 
     Returns (lines parsed, code, line index, byte position, count): on error, ``line index`` is
     the 0-based line, ``byte position`` the start of the bad token (or line) and ``count`` the
@@ -673,16 +673,14 @@ def _parse_point_lines(buf, n_lines, n_values, m, xyz, inten, rgb, o, off,
     ERR_COLOUR). With ``open_end`` the text may hold more or fewer lines than ``n_lines``: the
     kernel stops after ``n_lines`` or where the text ends, whichever comes first, and returns
     (lines parsed, OK, 0, the byte after the last line parsed, 0). The plain-decimal fast
-    path of :func:`_parse_token` is written out inline here
-    (a separate call measured 35% slower); other tokens go to :func:`_parse_number`.
+    path of :func:`_parse_token` is written out inline here (a separate call is slower:
+    ``benchmarks/bench_ingest.py``); other tokens go to :func:`_parse_number`.
 
     The bytes are read with :func:`_at`: ``i`` only grows from 0, and an unsigned index spares
-    numba's test for a negative one (which wraps round) at every byte (a 1.1 M line chunk 52 ->
-    39 ns a line, the same values).
+    numba's test for a negative one (which wraps round) at every byte.
 
     ``buf`` must be empty or end with LF (:func:`parse_point_lines` sees to it): a run of
-    digits or of blanks then always ends inside it, so those loops test no bound (a 4 MB piece
-    of a 446 M point furnace's scan 40 -> 35 ns a line, the same values); a token of more than
+    digits or of blanks then always ends inside it, so those loops test no bound; a token of more than
     ``_MAX_DIGITS`` digits, whose integer wraps round in the loop, goes to the slow path.
     """
     n = buf.size

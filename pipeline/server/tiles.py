@@ -48,7 +48,7 @@ import numpy as np
 from furnace_wall.storage.maps import TILE, MapLevel
 from furnace_wall.tasks.colormap import colorize
 
-try:  # ISA-L deflate: ~5x faster than zlib at level 1, same format (the `serve` extra has it)
+try:  # ISA-L deflate: faster than zlib at level 1, same format (the `serve` extra has it)
     from isal import isal_zlib as _deflate
 
     _DEFLATE_LEVEL = 1
@@ -341,8 +341,8 @@ def encode_png(rgba: np.ndarray) -> bytes:
     """Encode an (h, w, 4) uint8 RGBA image as PNG (filter 0, fast deflate).
 
     A map tile is noisy (millimetre noise spans several colour levels), so PNG's prediction
-    filters gain little and the deflate speed decides: ISA-L at level 1 when installed
-    (about 1 ms a tile), else zlib level 1 (3-5 ms).
+    filters gain little and the deflate speed decides: ISA-L at level 1 when installed, else
+    zlib level 1 (tiles per second: ``benchmarks/bench_tiles.py``).
     """
     if rgba.ndim != 3 or rgba.shape[2] != 4 or rgba.dtype != np.uint8:
         raise ValueError(f"expected (h, w, 4) uint8 RGBA, got {rgba.shape} {rgba.dtype}")

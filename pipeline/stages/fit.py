@@ -8,11 +8,9 @@ segments the radius profile and fits each method's surface.
 
 Every method is fitted in memory to that one sample: at most ``SAMPLE_POINTS`` section points,
 every k-th by global index (all of them on small jobs), so the sections are read once for the
-whole stage. The spline fits used to run as passes of partial sums over all section points
-(robust's 9 IRLS passes and bspline's 2 each read all 9.8 M section points of the 20 M point
-furnace: 15.5 of the stage's 18 s); there the sample (1.09 M points) moves the robust reference
-by 0.05 mm RMS (its RMS error against the simulator's true wall goes from 0.190 to 0.193 mm) and
-the bspline one by 0.11 mm RMS (against its own 18 mm model error): far under the 2.5 mm noise.
+whole stage, where passes of partial sums over all section points (robust's IRLS passes,
+bspline's two) read them again and again; the sample moves the references far less than the
+scans' noise (the stage's time: ``benchmarks/bench_profile.py``).
 The fits are independent and run two at a time on the client (their kernels release the GIL).
 """
 
@@ -37,14 +35,14 @@ from furnace_wall.tasks.profile import Segment, segments_from_dicts
 from furnace_wall.tasks.surfaces import surface_class
 
 #: section points a fit task reads at most (whole planes). A staged task reads a range of
-#: every staged tile (228 at 446 M points), ~60 us a tile whatever its size: groups of 500 000
-#: points made 113 tasks there, and ~1.5 of their ~10 s were those reads
+#: every staged tile, at a cost a tile whatever its size, so groups are large (the circles
+#: tasks' time: ``benchmarks/bench_profile.py``)
 GROUP_POINTS = 1_000_000
 #: section points the surface fits see at most (a deterministic stride over all of them)
 SAMPLE_POINTS = 1_200_000
 #: threads that fit the methods on the client, and the order they are started in (slowest
-#: first; on the 20 M point furnace's sample: robust 0.75 s, strips 0.35, nominal 0.15,
-#: bspline 0.12)
+#: first, so that the threads end together: each method's time, ``benchmarks/bench_run.py
+#: --each``)
 FIT_THREADS = 2
 FIT_ORDER = ("robust", "strips", "nominal", "bspline")
 
@@ -82,8 +80,8 @@ def circles_task(group: PlaneGroup, store_url: str, lay: SectionLayout, params: 
     are read once for both."""
     store = FurnaceStore.open(store_url)
     # the stored float32 offsets as they are (converting the groups' points to float64 world
-    # metres and copying out x, y took 0.23 of the 1.43 s of the 20 M point furnace's circle
-    # tasks, one process); each plane is fitted relative to its own mean point
+    # metres and copying out x, y was a large part of the circle tasks' time); each plane is
+    # fitted relative to its own mean point
     offsets, origin = store.read_section_offsets(group.start, group.stop)
     return _fit_group(group, lay, offsets, origin, params, seed, stride)
 
@@ -103,7 +101,7 @@ def circles_task_staged(item: tuple[PlaneGroup, Pieces], store_url: str, lay: Se
 def _fit_group(group: PlaneGroup, lay: SectionLayout, offsets: np.ndarray,
                origin: tuple[float, ...], params: dict[str, Any], seed: int,
                stride: int) -> tuple[Any, np.ndarray]:
-    # the layout comes from the driver (read in every task, a Zarr read of its offsets took 5-7 ms)
+    # the layout comes from the driver (a Zarr read of its offsets in every task costs more)
     local = lay.offsets[group.p0:group.p1 + 1] - group.start
     z = lay.plane_z()[group.p0:group.p1]
     fits = fit_circles(offsets, local, z, seed=seed, origin=origin[:2],
@@ -157,7 +155,7 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
             staged.start()
         # imported here, while the circle tasks run (or already by warm_up), not at the top:
         # the workers import this module for circles_task, and scipy.optimize (the profile's
-        # fits) cost each of them ~0.4 s of a cold run's circle fits
+        # fits) would slow down each of them in a cold run's circle fits
         from furnace_wall.tasks.segments import segment_profile
     except BaseException:
         circles.cancel()
@@ -204,12 +202,12 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
 
 def warm_up(cfg: JobConfig) -> None:
     """Load what the stage runs on the driver: the segmentation's module (scipy.optimize,
-    0.4-2 s to import) and, from numba's cache, the kernels of the map frame, the
+    slow to import) and, from numba's cache, the kernels of the map frame, the
     segmentation and each method's fit, run on a small synthetic furnace wall. The job calls
     it in a thread while the workers ingest (the driver only waits then): in a fresh process
-    (every ``furnace run``) numba's first kernel alone took 0.45-1.2 s, and all of it came
-    after the circle fits, with the raster pass waiting. Nothing it computes is kept; a
-    failure leaves the loading to the stage itself."""
+    (every ``furnace run``) the loading would otherwise come after the circle fits, with the
+    raster pass waiting. Nothing it computes is kept; a failure leaves the loading to the
+    stage itself."""
     try:
         from furnace_wall.tasks.segments import segment_profile
 

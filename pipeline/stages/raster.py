@@ -13,8 +13,7 @@
 3. *pyramid*: one task per method writes the remaining (small) levels from the last band level
    and the quicklook. Level 0 is complete before they start, so ``start_raster`` returns them
    running and the job starts the regions stage beside them. The staged tiles are deleted
-   beside them too, by a thread of the driver: deleting 1.4 GB of scratch (60 M points, four
-   methods) took 3.5 s while both workers waited.
+   beside them too, by a thread of the driver, so that no worker waits for the deletion.
 
 Each task owns whole output chunks; no two write the same chunk; no process holds the map.
 """
@@ -91,7 +90,7 @@ def choose_band(n_chunk_cols: int, n_workers: int, bytes_per_chunk_col: int) -> 
     them out); then narrower while that leaves a worker fewer than two bands.
 
     Five bands of four chunk columns on two workers keep one worker busy for three bands while
-    the other waits out the third (measured: 1.1 s of a 60 M point, four-method map stage);
+    the other waits out the third (the idle worker shows in ``benchmarks/bench_profile.py``);
     ten bands of two finish together."""
     n_workers = max(int(n_workers), 1)
     fits = [b for b in (8, 4, 2, 1) if b == 1 or b * bytes_per_chunk_col <= BAND_BYTES]

@@ -51,13 +51,12 @@ from furnace_wall.tasks.surfaces import surface_class
 
 #: pixels (height x width incl. halo) a band task holds at most (~20 bytes each at the peak).
 #: A band decodes its neighbours' whole chunk columns for its halo, so narrow bands decode
-#: more: on the 446 M point furnace's 422 Mpx map (15 758 rows), bands of one chunk column
-#: (16 M pixels) decoded three columns for each, and the stage took 10.6 s (2 workers, median
-#: of 4) at 620 MB peak RSS a worker; bands of four (40 M) take 9.3 s at 880 MB
+#: more; wider ones trade a worker's memory for that (stage time and peak RSS a worker:
+#: ``benchmarks/bench_run.py``)
 BAND_PIXELS = 40_000_000
 #: bands per worker when memory allows: enough that the last tasks (and the raster stage's
-#: pyramid tasks, which run beside these) leave little idle time, each still ~0.2 s of work on
-#: a 20 Mpx map; the halo adds 2 x 2 gap_px columns per band
+#: pyramid tasks, which run beside these) leave little idle time, each still worth a task on
+#: a small map; the halo adds 2 x 2 gap_px columns per band
 BANDS_PER_WORKER = 3
 
 #: columns of the CSV output, in order (``bbox`` is split into its four numbers)

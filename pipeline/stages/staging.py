@@ -75,9 +75,8 @@ KEY, SRC, N, DST, PLANE, SCAN = range(6)
 class Pieces:
     """Pieces as one int64 table, a row ``(key, src, n, dst, plane, scan)`` each, ``key`` an
     index into ``keys`` (the staged tiles): a sequence of :class:`Piece` to read, one array to
-    send. A 446 M point job has ~10^5 pieces, which go to the workers twice (the circle fits
-    and the sections writes): 113 tasks of 900 Piece objects each took 3.6 s from submit to
-    their (trivial) results on a 2-worker cluster, as tables 0.8 s."""
+    send. A large job has ~10^5 pieces, which go to the workers twice (the circle fits and the
+    sections writes), and Dask sends one array far faster than as many small objects."""
 
     __slots__ = ("keys", "table")
 

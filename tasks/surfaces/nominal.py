@@ -3,7 +3,7 @@
 Each segment is fitted to its section points by the faithful least squares of Lukacs, Marshall &
 Martin (1998), solved by Levenberg-Marquardt with an analytic Jacobian (:func:`lm_fit`: MINPACK's
 ``lmder`` strategy and stopping tests on the normal equations, each evaluation one numba pass over
-the points; it gives MINPACK's surfaces to 5 nm, 3-4x faster and without BLAS threads), with the
+the points; it gives MINPACK's surfaces to 5 nm, faster and without BLAS threads), with the
 axis DIRECTION fixed to the centre line (the
 map frame's z axis), as the paper does because short segments make the direction unstable. The
 axis POSITION is free: every segment gets its own offset (a, b) from the map axis (metres along

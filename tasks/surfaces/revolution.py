@@ -53,7 +53,7 @@ _TORUS_CLAMP = 1.0 - 1e-9
 
 # sin and cos of one angle for the per-point kernels: fdlibm's kernels on [-pi/4, pi/4] after a
 # Cody-Waite reduction by pi/2 (absolute error <= 2.3e-16 for |theta| up to ~1e5, against
-# libm's 1 ulp), without libm calls, about 4x faster than np.sin plus np.cos in numba
+# libm's 1 ulp), without libm calls, so faster than np.sin plus np.cos in numba
 _INV_PIO2 = 6.36619772367581382433e-01
 _PIO2_1 = 1.57079632673412561417e00    # the first 33 bits of pi/2: k * _PIO2_1 is exact
 _PIO2_1T = 6.07710050650619224932e-11  # pi/2 - _PIO2_1
@@ -299,11 +299,10 @@ def _check_table(table: np.ndarray) -> np.ndarray:
 # theta and z (a scan column climbs the wall, so its points stay in a segment for hundreds of
 # rows). Each run goes, as slices, to a loop for its segment's kind with the segment's parameters
 # held in registers and no branch, which LLVM vectorises (IEEE division, ``ngjit_ieee``; a loop
-# from i0 to i1 instead of over whole slices gathered and scattered: a negative index wraps
-# round, so the addresses are not affine, 7.0 against 3.0 ns a point); one loop that
-# looked up every point's segment and kind ran 21-27 ns a point here, the runs 4.8-6.3 (tiles
-# of the 60 M point furnace, nominal). The arithmetic per point is the same, so the results
-# are the same bits.
+# over whole slices, as a loop from i0 to i1 with a possibly negative index that wraps round
+# has no affine addresses); one loop that looks up every point's segment and kind is several
+# times slower (the raster stage's time: ``benchmarks/bench_run.py``). The arithmetic per point
+# is the same, so the results are the same bits.
 
 
 @ngjit_inline

@@ -624,8 +624,8 @@ def solve_penalised(grid: SplineGrid, ne: NormalEquations, n_points: float, lam:
     """Control points minimising the data term plus n lambda / (m_u m_v) times the penalty.
 
     Solved by banded Cholesky (:func:`solve_band_cholesky`, single-threaded numba: LAPACK's
-    ``pbsv`` through a multi-threaded OpenBLAS took 0.6 s instead of 3 ms for the robust
-    fit's 950 unknowns on a busy two-core machine, as its threads wait for each other).
+    ``pbsv`` through a multi-threaded OpenBLAS is far slower on a busy machine, as its
+    threads wait for each other).
 
     Parameters
     ----------

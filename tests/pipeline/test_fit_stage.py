@@ -129,11 +129,14 @@ import json, sys
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.stages import fit
 assert "furnace_wall.tasks.segments" not in sys.modules
+assert "furnace_wall.tasks.segment_fits" not in sys.modules
 cfg = JobConfig(scans=(), store="unused", methods=("nominal", "strips", "bspline", "robust"))
 fit.warm_up(cfg)
-import furnace_wall.tasks.frame, furnace_wall.tasks.segments, furnace_wall.tasks.surfaces.nominal, furnace_wall.tasks.surfaces.robust
-kernels = [furnace_wall.tasks.frame.axis_components, furnace_wall.tasks.frame.polar_in_place, furnace_wall.tasks.segments._line_kernel,
-           furnace_wall.tasks.segments._tube_kernel, furnace_wall.tasks.segments._window_medians,
+import furnace_wall.tasks.frame, furnace_wall.tasks.segment_breaks, furnace_wall.tasks.segment_fits
+import furnace_wall.tasks.surfaces.nominal, furnace_wall.tasks.surfaces.robust
+kernels = [furnace_wall.tasks.frame.axis_components, furnace_wall.tasks.frame.polar_in_place,
+           furnace_wall.tasks.segment_fits._line_kernel, furnace_wall.tasks.segment_fits._tube_kernel,
+           furnace_wall.tasks.segment_breaks._window_medians,
            furnace_wall.tasks.surfaces.nominal._lm_fit, furnace_wall.tasks.surfaces.robust._robust_pass]
 print(json.dumps({k.py_func.__qualname__: len(k.signatures) for k in kernels}))
 """

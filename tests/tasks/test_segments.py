@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from furnace_wall.tasks import segments as seg
+from furnace_wall.tasks import segment_breaks as breaks
+from furnace_wall.tasks import segment_fits as fits
 from furnace_wall.tasks.profile import Segment, profile_radius
 from furnace_wall.tasks.segments import segment_profile
 
@@ -237,7 +238,7 @@ def test_best_kink_matches_brute_force() -> None:
     r = np.where(z < 1.3, 2.0, 2.0 + 0.4 * (z - 1.3)) + rng.normal(0.0, 0.01, z.size)
     w = rng.uniform(0.5, 2.0, z.size)
     for zj, window in ((None, np.inf), (1.2, 0.4)):
-        sse, i = seg._best_kink(z, r, w, zj, window)
+        sse, i = fits._best_kink(z, r, w, zj, window)
         brute = []
         for k in range(4, z.size - 3):
             if zj is not None and abs(0.5 * (z[k - 1] + z[k]) - zj) > window:
@@ -254,7 +255,7 @@ def test_best_hinge_matches_brute_force() -> None:
     z = np.sort(rng.uniform(0.0, 2.0, 29))
     r = 1.0 + 0.1 * z + 0.5 * np.maximum(z - 0.9, 0) + rng.normal(0.0, 0.005, z.size)
     w = np.ones(z.size)
-    got = seg._best_hinge(z, r, w, 1.0, 0.3)
+    got = fits._best_hinge(z, r, w, 1.0, 0.3)
     brute = np.inf
     for zs in np.linspace(max(0.7, z[3]), min(1.3, z[-4]), 500):
         a = np.stack([np.ones_like(z), z - zs, np.maximum(z - zs, 0)], axis=1)
@@ -269,10 +270,10 @@ def test_best_hinge_matches_brute_force() -> None:
 @pytest.mark.parametrize("slope", [0.0, 0.3, -0.5])
 def test_tangent_center_is_tangent(sign: float, slope: float) -> None:
     c0, zt, tube = 4.0, 2.0, 0.7
-    zc, rc = seg._tangent_center(c0, slope, zt, tube, sign)
+    zc, rc = fits._tangent_center(c0, slope, zt, tube, sign)
     coef = (zc, rc, tube, sign)
-    assert seg._arc_eval(coef, np.array([zt]))[0] == pytest.approx(c0 + slope * zt, abs=1e-12)
-    assert float(seg._arc_slope(coef, zt)) == pytest.approx(slope, abs=1e-12)
+    assert fits._arc_eval(coef, np.array([zt]))[0] == pytest.approx(c0 + slope * zt, abs=1e-12)
+    assert float(fits._arc_slope(coef, zt)) == pytest.approx(slope, abs=1e-12)
 
 
 def test_local_noise_matches_the_noise() -> None:
@@ -282,7 +283,7 @@ def test_local_noise_matches_the_noise() -> None:
     z = z[keep]
     sigma = np.where(z < 10.0, 0.004, 0.012)
     r = 3.0 + 0.02 * z + 0.3 * np.maximum(z - 5.0, 0) + rng.normal(0.0, 1.0, z.size) * sigma
-    est = seg._local_noise(z, r)
+    est = breaks._local_noise(z, r)
     np.testing.assert_allclose(np.median(est[z < 7.0]), 0.004, rtol=0.25)
     np.testing.assert_allclose(np.median(est[z > 13.0]), 0.012, rtol=0.25)
 
@@ -296,7 +297,7 @@ def test_line_fit_matches_weighted_least_squares() -> None:
     r = 5.0 + 0.2 * z + rng.normal(0.0, 0.01, z.size)
     w = rng.uniform(0.5, 2.0, z.size)
     w[rng.choice(z.size, 9, replace=False)] = 0.0  # planes the fits ignore
-    fit = seg._fit_line(z, r, w)
+    fit = fits._fit_line(z, r, w)
     assert fit is not None
     m = w > 0
     a = np.stack([np.ones(m.sum()), z[m]], axis=1) * np.sqrt(w[m])[:, None]
@@ -307,14 +308,14 @@ def test_line_fit_matches_weighted_least_squares() -> None:
     assert fit.sse_u == pytest.approx(float(e @ e), rel=1e-9)
     assert fit.n == int(m.sum())
     # one usable plane, or all at one height: no line
-    assert seg._fit_line(z, r, np.where(np.arange(z.size) == 3, 1.0, 0.0)) is None
-    assert seg._fit_line(np.full(5, 2.0), r[:5], np.ones(5)) is None
+    assert fits._fit_line(z, r, np.where(np.arange(z.size) == 3, 1.0, 0.0)) is None
+    assert fits._fit_line(np.full(5, 2.0), r[:5], np.ones(5)) is None
 
 
 def _naive_tube_cost(z: np.ndarray, r: np.ndarray, w: np.ndarray, line: tuple[float, float],
                      zt: float, sign: float, tube: float) -> float:
     """Weighted SSE of the arc of radius ``tube`` tangent to ``line`` at zt, plane by plane."""
-    zc, rc = seg._tangent_center(line[0], line[1], zt, tube, sign)
+    zc, rc = fits._tangent_center(line[0], line[1], zt, tube, sign)
     total = 0.0
     for zi, ri, wi in zip(z, r, w, strict=True):
         model = rc + sign * np.sqrt(max(tube * tube - (zi - zc) ** 2, 0.0))
@@ -326,11 +327,11 @@ def _naive_tube_cost(z: np.ndarray, r: np.ndarray, w: np.ndarray, line: tuple[fl
 def test_tangent_tube_finds_the_arc(sign: float, slope: float) -> None:
     rng = np.random.default_rng(8)
     line, zt, tube = (3.0, slope), 1.0, 0.8
-    zc, rc = seg._tangent_center(*line, zt, tube, sign)
+    zc, rc = fits._tangent_center(*line, zt, tube, sign)
     z = np.sort(rng.uniform(zt, zt + 0.5, 25))
     r = rc + sign * np.sqrt(tube * tube - (z - zc) ** 2) + rng.normal(0.0, 0.002, z.size)
     w = rng.uniform(0.5, 2.0, z.size)
-    got = seg._tangent_tube(z, r, w, line, zt, sign)
+    got = fits._tangent_tube(z, r, w, line, zt, sign)
     assert got is not None
     best_tube, cost = got
     assert cost == pytest.approx(_naive_tube_cost(z, r, w, line, zt, sign, best_tube), rel=1e-9)
@@ -356,7 +357,7 @@ def test_tangent_tube_finds_the_arc(sign: float, slope: float) -> None:
     assert cost <= min(brute) * (1 + 1e-4)
     assert best_tube == pytest.approx(tube, rel=0.05)
     # a plane at the tangent height alone bounds no tube
-    assert seg._tangent_tube(np.array([zt]), np.array([3.0]), np.ones(1), line, zt, sign) is None
+    assert fits._tangent_tube(np.array([zt]), np.array([3.0]), np.ones(1), line, zt, sign) is None
 
 
 def test_window_medians_are_numpys() -> None:
@@ -365,7 +366,7 @@ def test_window_medians_are_numpys() -> None:
     e[rng.choice(e.size, 30, replace=False)] = np.nan
     lo = rng.integers(0, 190, 60)
     hi = np.minimum(lo + rng.integers(0, 40, 60), e.size)
-    got = seg._window_medians(e, lo, hi, 3)
+    got = breaks._window_medians(e, lo, hi, 3)
     for g, a, b in zip(got, lo, hi, strict=True):
         vals = e[a:b][np.isfinite(e[a:b])]
         if vals.size >= 3:
@@ -386,10 +387,10 @@ def test_tangent_jacobian_matches_finite_differences(arc_above: bool, sign: floa
 
     def residuals(q: np.ndarray) -> np.ndarray:
         c0, c1, zt, tube = q
-        zc, rc = seg._tangent_center(c0, c1, zt, tube, sign)
+        zc, rc = fits._tangent_center(c0, c1, zt, tube, sign)
         on_arc = z >= zt if arc_above else z < zt
-        return np.where(on_arc, seg._arc_eval((zc, rc, tube, sign), z), c0 + c1 * z) * sw
+        return np.where(on_arc, fits._arc_eval((zc, rc, tube, sign), z), c0 + c1 * z) * sw
 
-    jac = seg._tangent_jacobian(p, z, sw, arc_above, sign)
+    jac = fits._tangent_jacobian(p, z, sw, arc_above, sign)
     np.testing.assert_allclose(jac, approx_derivative(residuals, p, method="3-point"),
                                atol=1e-7)

@@ -40,7 +40,6 @@ from fsspec.implementations.local import LocalFileSystem
 from furnace_wall.storage.errors import PTXFormatError
 from furnace_wall.storage.localread import RangeReader, aligned_buffer, readinto_at
 from furnace_wall.tasks.textparse import (
-    ERR_LINE_COUNT,
     ParsedPoints,
     PointFormatError,
     TextParseError,
@@ -54,6 +53,7 @@ from furnace_wall.tasks.textparse import (
     rfind_byte,
     skip_whitespace,
 )
+from furnace_wall.tasks.textparse.codes import ERR_LINE_COUNT
 
 __all__ = [
     "FileProbe",

@@ -11,7 +11,7 @@ import fsspec
 import numpy as np
 import pytest
 
-import furnace_wall.storage.ptx as ptx
+import furnace_wall.storage.ptx.read as ptx_read
 from furnace_wall.storage.errors import PTXFormatError
 from furnace_wall.storage.ptx import (
     PTXScan,
@@ -462,7 +462,7 @@ def test_read_columns_in_pieces_is_the_same_read(tmp_path: Path, monkeypatch,
                                                  piece_bytes: int) -> None:
     """Columns parsed piece by piece as they are read (``column_offsets``) are the columns
     parsed at once, for pieces of one column, of a few, of all."""
-    monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", piece_bytes)
+    monkeypatch.setattr(ptx_read, "PARSE_PIECE_BYTES", piece_bytes)
     rng = np.random.default_rng(9)
     path = str(tmp_path / "pieces.ptx")
     write_ptx(path, [_random_scan(rng, 40, 13, False), _random_scan(rng, 11, 6, True)])
@@ -483,7 +483,7 @@ def test_read_columns_in_pieces_is_the_same_read(tmp_path: Path, monkeypatch,
 
 
 def test_a_bad_token_in_a_later_piece_names_its_line(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", 200)
+    monkeypatch.setattr(ptx_read, "PARSE_PIECE_BYTES", 200)
     rng = np.random.default_rng(10)
     path = str(tmp_path / "bad-piece.ptx")
     write_ptx(path, [_random_scan(rng, 40, 13, False)])
@@ -543,7 +543,7 @@ def test_read_columns_from_is_the_indexed_read(tmp_path: Path, monkeypatch, rgb:
                                                hint: int | None, per: int) -> None:
     """Runs read without an index, each starting where the one before said, give the indexed
     read's points bit for bit and the index's column offsets, for any piece size and guess."""
-    monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", piece_bytes)
+    monkeypatch.setattr(ptx_read, "PARSE_PIECE_BYTES", piece_bytes)
     rng = np.random.default_rng(per * 10 + piece_bytes % 97)
     path = str(tmp_path / "on.ptx")
     write_ptx(path, [_random_scan(rng, 40, 13, rgb)], crlf=crlf)
@@ -625,7 +625,7 @@ def test_a_truncated_scan_is_reported_as_the_index_does(tmp_path: Path, keep: in
 
 
 def test_read_columns_from_names_the_line_of_a_bad_token(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr(ptx, "PARSE_PIECE_BYTES", 200)
+    monkeypatch.setattr(ptx_read, "PARSE_PIECE_BYTES", 200)
     rng = np.random.default_rng(12)
     path = str(tmp_path / "bad-on.ptx")
     write_ptx(path, [_random_scan(rng, 40, 13, False)])

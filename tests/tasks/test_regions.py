@@ -594,7 +594,7 @@ def _same(a, b, name=""):
 def test_skipped_rows_change_no_partial(monkeypatch, seed):
     """The footprint and hole passes skip the rows ``label_band`` flags as holding neither;
     with every row scanned (``rows=None``) each band's partials must be the same."""
-    import furnace_wall.tasks.regions as regions_mod
+    import furnace_wall.tasks.regions.measures as regions_mod
 
     rng = np.random.default_rng(100 + seed)
     n_z, n_theta = int(rng.integers(56, 72)), int(rng.integers(16, 30))
@@ -621,7 +621,7 @@ def test_skipped_rows_change_no_partial(monkeypatch, seed):
 def test_classes_on_active_runs_equal_the_whole_band(monkeypatch, gap_px):
     """``label_band`` classifies the active row runs only; every class (and so every label and
     hole) must be the one the whole band gives, also where NaN leaves healthy pixels far away."""
-    import furnace_wall.tasks.regions as regions_mod
+    import furnace_wall.tasks.regions.labelling as regions_mod
 
     rng = np.random.default_rng(gap_px)
     halo = 2 * gap_px

@@ -21,8 +21,8 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
-from pathlib import Path
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np

@@ -28,8 +28,8 @@ def run_preset(preset: str, seed: int, points: int | None, scale: float) -> dict
     from furnace_wall.pipeline.evaluate import evaluate_store
     from furnace_wall.pipeline.job import run_job
     from furnace_wall.pipeline.runner import Runner
-    from furnace_wall.pipeline.tuning import tune_driver
     from furnace_wall.pipeline.simulate import write_simulation
+    from furnace_wall.pipeline.tuning import tune_driver
 
     out = WORK / f"table3-{preset}-s{seed}"
     files = write_simulation(out, preset=preset, seed=seed, points=points, scale=scale)

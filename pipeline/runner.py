@@ -202,7 +202,9 @@ class Pending:
     """Tasks of one label started by :meth:`Runner.submit`; results in item order.
 
     A task that raises stops the whole group: the others are cancelled and the task's own
-    exception is raised by :meth:`completed` / :meth:`result` (or :meth:`wait`).
+    exception is raised by :meth:`completed` / :meth:`result` (or :meth:`wait`). A thin layer
+    over Dask's futures, kept because a stage adds items while earlier ones run, follows them
+    on its progress bar and runs the same way on the local schedulers.
     """
 
     def __init__(self, runner: Runner, label: str, fn: Callable[..., Any], items: list[Any],

@@ -117,7 +117,7 @@ def profile_e57_scan(points: int) -> dict:
         index_e57,
         ingest_e57_scan,
     )
-    from furnace_wall.pipeline.stages.sections import sections_origin
+    from furnace_wall.pipeline.stages.staging import sections_origin
 
     out = simulated(points, "e57")
     cfg = load_job(str(out / "job.toml"), env={})
@@ -163,7 +163,7 @@ def one_core_pair(points: int, repeats: int = 5) -> dict:
         index_e57,
         ingest_e57_scan,
     )
-    from furnace_wall.pipeline.stages.sections import sections_origin
+    from furnace_wall.pipeline.stages.staging import sections_origin
     from furnace_wall.storage.ptx import index_ptx
 
     best: dict[str, list[float]] = {"ptx": [], "e57": []}

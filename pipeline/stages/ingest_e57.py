@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from furnace_wall.pipeline.stages.sections import TileJob, stage_tile
+from furnace_wall.pipeline.stages.staging import TileJob, stage_tile
 from furnace_wall.storage.e57 import BLOCK_RECORDS, E57Scan, read_blocks, read_e57_scans
 from furnace_wall.storage.errors import E57FormatError
 from furnace_wall.storage.ptx import ScanHeader

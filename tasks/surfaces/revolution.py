@@ -43,21 +43,17 @@ from collections.abc import Sequence
 import numpy as np
 
 from furnace_wall.tasks._jit import ngjit, ngjit_ieee, ngjit_inline
+from furnace_wall.tasks.kinds import CONE, CYLINDER, KIND_CODES
+from furnace_wall.tasks.kinds import KIND_PARAMS as _PARAM_ORDER
 from furnace_wall.tasks.profile import Segment
 
-KIND_CODES = {"cylinder": 0, "cone": 1, "torus": 2}
 TABLE_COLUMNS = ("kind", "z_min", "z_max", "p0", "p1", "p2", "p3", "a_m", "b_m")
-_PARAM_ORDER = {
-    "cylinder": ("radius",),
-    "cone": ("radius_bottom", "radius_top"),
-    "torus": ("center_z", "center_r", "tube_radius", "sign"),
-}
 #: same clamp of z - center_z as ``Segment.radius`` (keeps the torus slope finite at its poles)
 _TORUS_CLAMP = 1.0 - 1e-9
 
 # sin and cos of one angle for the per-point kernels: fdlibm's kernels on [-pi/4, pi/4] after a
 # Cody-Waite reduction by pi/2 (absolute error <= 2.3e-16 for |theta| up to ~1e5, against
-# libm's 1 ulp), without libm calls, about 4x faster than np.sin plus np.cos in numba
+# libm's 1 ulp), without libm calls, so faster than np.sin plus np.cos in numba
 _INV_PIO2 = 6.36619772367581382433e-01
 _PIO2_1 = 1.57079632673412561417e00    # the first 33 bits of pi/2: k * _PIO2_1 is exact
 _PIO2_1T = 6.07710050650619224932e-11  # pi/2 - _PIO2_1
@@ -221,9 +217,9 @@ def _torus_rho(zi, zc, rc, tube, sign):  # pragma: no cover - compiled
 def _segment_rho(table, k, zi):  # pragma: no cover - compiled
     """rho and d rho / dz of row k's profile about its own axis at height zi."""
     kind = table[k, 0]
-    if kind == 0.0:
+    if kind == CYLINDER:
         return table[k, 3], 0.0
-    if kind == 1.0:
+    if kind == CONE:
         drho = _cone_slope(table, k)
         return table[k, 3] + drho * (zi - table[k, 1]), drho
     return _torus_rho(zi, table[k, 3], table[k, 4], table[k, 5], table[k, 6])
@@ -303,11 +299,10 @@ def _check_table(table: np.ndarray) -> np.ndarray:
 # theta and z (a scan column climbs the wall, so its points stay in a segment for hundreds of
 # rows). Each run goes, as slices, to a loop for its segment's kind with the segment's parameters
 # held in registers and no branch, which LLVM vectorises (IEEE division, ``ngjit_ieee``; a loop
-# from i0 to i1 instead of over whole slices gathered and scattered: a negative index wraps
-# round, so the addresses are not affine, 7.0 against 3.0 ns a point); one loop that
-# looked up every point's segment and kind ran 21-27 ns a point here, the runs 4.8-6.3 (tiles
-# of the 60 M point furnace, nominal). The arithmetic per point is the same, so the results
-# are the same bits.
+# over whole slices, as a loop from i0 to i1 with a possibly negative index that wraps round
+# has no affine addresses); one loop that looks up every point's segment and kind is several
+# times slower (the raster stage's time: ``benchmarks/bench_run.py``). The arithmetic per point
+# is the same, so the results are the same bits.
 
 
 @ngjit_inline
@@ -371,9 +366,9 @@ def _offset_profile_difference(theta, z, r, table, out):  # pragma: no cover - c
             kind = table[k, 0]
             a = table[k, 7]
             b = table[k, 8]
-            if kind == 0.0:
+            if kind == CYLINDER:
                 _run_cylinder(theta[i:j], r[i:j], out[i:j], table[k, 3], a, b)
-            elif kind == 1.0:
+            elif kind == CONE:
                 drho = _cone_slope(table, k)
                 _run_cone(theta[i:j], z[i:j], r[i:j], out[i:j], table[k, 1], table[k, 3], drho,
                           a, b)

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from furnace_wall.storage.errors import FurnaceError
 from rich.console import Console
 from rich.table import Table
 

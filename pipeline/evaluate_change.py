@@ -23,6 +23,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+
 from furnace_wall.storage.changes import change_pairs, read_change
 from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.align import transform_error

@@ -20,8 +20,8 @@ import numpy as np
 
 from furnace_wall.pipeline.config import job_toml
 from furnace_wall.pipeline.inputs import check_simulation_out
-from furnace_wall.storage.errors import JobError
 from furnace_wall.storage.e57 import E57Write, write_e57
+from furnace_wall.storage.errors import JobError
 from furnace_wall.storage.ptx import PTXScan, write_ptx
 from furnace_wall.tasks.pose import matrix_quaternion
 from furnace_wall.tasks.simulate import PRESETS, simulate

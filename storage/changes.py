@@ -21,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+
 from furnace_wall.storage.errors import StoreError
 from furnace_wall.storage.maps import MAP_CODECS, TILE, MapLevel
 from furnace_wall.storage.store import DENSE, FurnaceStore, _fs_and_path, store_exists

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from furnace_wall.tasks.change import ChangeGrid
 from furnace_wall.tasks.frame import AxisFrame
 from furnace_wall.tasks.surfaces.base import ReferenceSurface

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from furnace_wall.pipeline.runner import Runner
 from furnace_wall.storage.changes import check_out, path_exists, publish_store, write_change
 from furnace_wall.storage.errors import StoreError

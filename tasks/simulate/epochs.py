@@ -34,6 +34,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+
 from furnace_wall.tasks.frame import AxisFrame
 from furnace_wall.tasks.profile import Segment, profile_radius
 from furnace_wall.tasks.simulate.presets import (

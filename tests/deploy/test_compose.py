@@ -186,6 +186,7 @@ def test_compose_tile_server_serves_the_stores(compose_run):
     import asyncio
 
     import httpx
+
     from furnace_wall.pipeline.server import create_app
 
     assert [f["id"] for f in compose_run["furnaces"]["furnaces"]] == ["bf2"]

@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 import xarray as xr
+
 from furnace_wall.pipeline.config import load_job
 from furnace_wall.pipeline.evaluate_change import score_change
 from furnace_wall.pipeline.job import run_job

@@ -17,7 +17,6 @@ from furnace_wall.storage import maps
 from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.frame import AxisFrame
 
-
 # the whole job on a 1.2 M point furnace, shared by every test here
 pytestmark = pytest.mark.slow
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+
 from furnace_wall.tasks.align import (
     apply,
     axis_transform,

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from scipy.stats import t as student_t
+
 from furnace_wall.tasks.change import (
     ChangeGrid,
     cell_moments,
@@ -14,7 +16,6 @@ from furnace_wall.tasks.change import (
     mean_var,
     years_between,
 )
-from scipy.stats import t as student_t
 
 GRID = ChangeGrid(z_min_m=1.0, n_z=7, n_theta=11, cell_z_m=0.3, cell_theta_rad=2 * math.pi / 11)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from furnace_wall.tasks.align import apply
 from furnace_wall.tasks.frame import AxisFrame
 from furnace_wall.tasks.simulate import HIT_NAMES, WallModel, wall_radius

@@ -510,7 +510,21 @@ def compare(
                            registration_m=registration, student=not normal_lod, force=force)
     for line in _compare_lines(info):
         console.print(line)
+    for line in _region_lines(out, info):
+        console.print(line)
     console.print(f"  store  {out}  ({time.perf_counter() - t0:.1f} s)")
+
+
+def _region_lines(out: str, info: dict) -> list[str]:
+    """The region-change table, one line a row (growth in mm past its level of detection)."""
+    if "skipped" in (info.get("regions") or {"skipped": ""}):
+        return []
+    from furnace_wall.pipeline.stages.compare_regions import row_line
+    from furnace_wall.storage.changes import read_region_changes
+    from furnace_wall.storage.store import FurnaceStore
+
+    rows = read_region_changes(FurnaceStore.open(out), info["pair"])
+    return [row_line(r) for r in rows]
 
 
 def _compare_lines(info: dict) -> list[str]:
@@ -528,6 +542,14 @@ def _compare_lines(info: dict) -> list[str]:
     if info.get("years"):
         lines.append(f"  dates      {info['dates'][0]} to {info['dates'][1]} "
                      f"({info['years']:.2f} years): rate in m/year stored")
+    regions = info.get("regions") or {}
+    if "skipped" in regions:
+        lines.append(f"  regions    not matched: {regions['skipped']}")
+    elif regions:
+        from furnace_wall.pipeline.stages.compare_regions import counts_line
+
+        lines.append(f"  regions    {regions['baseline_regions']} baseline, "
+                     f"{regions['current_regions']} current: {counts_line(regions)}")
     return lines
 
 

@@ -13,6 +13,11 @@ a group holding, with dims ``("z", "theta")`` and the 1-D coordinates ``z`` (met
 
 Level l + 1 halves level l (NaN-aware 2 x 2 mean of change, lod and rate; significance
 recomputed from them) until both sizes fit one 256 x 256 tile.
+
+``regions/<pair>`` is the table of regions across the two campaigns (one 1-D array a column of
+``storage.tables.MATCH_COLUMNS`` along ``match``; ``xarray.open_zarr(store,
+group="regions/<pair>").to_dataframe()`` is the table), its attribute ``matches`` the same rows
+as records and ``settings`` how they were matched.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 from furnace_wall.storage.errors import StoreError
 from furnace_wall.storage.maps import MAP_CODECS, TILE, MapLevel
 from furnace_wall.storage.store import DENSE, FurnaceStore, _fs_and_path, store_exists
+from furnace_wall.storage.tables import MATCH_COLUMNS, MATCH_DIM, read_table, write_table
 
 CHANGE_CHUNK = 512
 _ARRAYS = {
@@ -83,6 +89,42 @@ def read_change(store: FurnaceStore, pair: str, level: int = 0) -> dict[str, np.
     """The arrays of one level of ``changes/<pair>`` (NumPy, whole)."""
     g = store.root[f"changes/{pair}/{level}"]
     return {name: np.asarray(g[name][...]) for name in g.array_keys()}  # type: ignore[union-attr]
+
+
+def write_region_changes(store: FurnaceStore, pair: str, rows: Sequence[Mapping[str, Any]],
+                         settings: Mapping[str, Any]) -> None:
+    """Write the table of regions across the pair, ``regions/<pair>``."""
+    g = store.root.require_group(f"regions/{pair}", overwrite=True)
+    write_table(g, MATCH_COLUMNS, rows, MATCH_DIM)
+    g.attrs.update({"matches": [_json_row(r) for r in rows], "settings": dict(settings)})
+
+
+def read_region_changes(store: FurnaceStore, pair: str) -> list[dict[str, Any]]:
+    """The rows of ``regions/<pair>`` (:data:`~furnace_wall.storage.tables.MATCH_COLUMNS`).
+
+    Raises
+    ------
+    StoreError
+        When the change store has no region table for the pair (compared without regions).
+    """
+    try:
+        g = store.root[f"regions/{pair}"]
+    except KeyError:
+        raise StoreError(f"{store.url}: no region table for {pair} (a store compared before "
+                         "regions were matched, or without the regions stage)") from None
+    return read_table(g, MATCH_COLUMNS)  # type: ignore[arg-type]
+
+
+def _json_row(row: Mapping[str, Any]) -> dict[str, Any]:
+    out = {}
+    for c in MATCH_COLUMNS:
+        v = row.get(c.name)
+        if isinstance(v, float | np.floating):
+            v = float(v) if np.isfinite(v) else None
+        elif isinstance(v, np.integer):
+            v = int(v)
+        out[c.name] = v
+    return out
 
 
 def change_pairs(store: FurnaceStore) -> list[str]:

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import zarr
 
-__all__ = ["REGION_COLUMNS", "Column", "flat_region", "read_table", "write_region_table"]
+__all__ = ["MATCH_COLUMNS", "REGION_COLUMNS", "Column", "flat_region", "read_table",
+           "write_region_table", "write_table"]
 
 #: the dimension of the regions table
 REGION_DIM = "region"
@@ -56,6 +57,45 @@ REGION_COLUMNS = (
 )
 
 
+#: the dimension of a change store's table of regions across campaigns
+MATCH_DIM = "match"
+
+
+def _pair_columns(stem: str, units: str, what: str) -> tuple[Column, ...]:
+    suffix = "_" + units
+    return (Column(f"{stem}_baseline{suffix}", "float64", units, f"{what} in the baseline "
+                   "(its own table; NaN = no baseline region)"),
+            Column(f"{stem}_current{suffix}", "float64", units, f"{what} in the current "
+                   "campaign (its own table; NaN = no current region)"),
+            Column(f"{stem}_change{suffix}", "float64", units,
+                   f"{what}, current minus baseline (a missing side counts 0)"))
+
+
+#: the region-change table's columns (``regions/<pair>`` of a change store), in order (also the
+#: CSV and JSON outputs'); positions are in the baseline's map frame
+MATCH_COLUMNS = (
+    Column("match", "int32", None, "row number"),
+    Column("status", "str", None, "new, grown, stable, shrunk or repaired"),
+    Column("kind", "str", None, "wearing or scaffolding"),
+    Column("baseline_id", "int32", None, "region id in the baseline's table, 0 = none"),
+    Column("current_id", "int32", None, "region id in the current campaign's table, 0 = none"),
+    Column("centroid_theta_rad", "float64", "rad",
+           "centroid in the baseline's frame (the current region's when there is one)"),
+    Column("centroid_z_m", "float64", "m", "centroid height in the baseline's frame"),
+    Column("overlap", "float64", "1", "overlap of the two footprints as a share of the smaller"),
+    *_pair_columns("area", "m2", "area"),
+    *_pair_columns("max_depth", "m", "largest depth"),
+    *_pair_columns("mean_depth", "m", "mean depth"),
+    *_pair_columns("volume", "m3", "volume"),
+    Column("cells", "int64", "1", "observed change cells of the union of the footprints"),
+    Column("growth_mean_m", "float64", "m",
+           "mean change over the footprint, + = deeper wear or thicker scaffolding"),
+    Column("growth_max_m", "float64", "m", "largest growth of a cell of the footprint"),
+    Column("growth_volume_m3", "float64", "m3", "growth summed over the footprint's cells"),
+    Column("growth_lod_m", "float64", "m", "level of detection (95 %) of growth_mean_m"),
+)
+
+
 def flat_region(record: Mapping[str, Any]) -> dict[str, Any]:
     """A region record with ``bbox`` as its four columns, in :data:`REGION_COLUMNS` order."""
     t0, z0, t1, z1 = record["bbox"]
@@ -72,6 +112,23 @@ def _values(col: Column, rows: Sequence[Mapping[str, Any]]) -> np.ndarray:
     return np.array([int(r[col.name]) for r in rows], dtype=col.dtype)
 
 
+def write_table(group: zarr.Group, columns: Sequence[Column], rows: Sequence[Mapping[str, Any]],
+                dim: str) -> None:
+    """Write ``rows`` (records with the keys of ``columns``) as one 1-D array per column of
+    ``group`` along ``dim``, replacing arrays of these names."""
+    n = len(rows)
+    for col in columns:
+        attrs: dict[str, Any] = {"long_name": col.long_name}
+        if col.units is not None:
+            attrs["units"] = col.units
+        dtype: Any = str if col.dtype == "str" else col.dtype
+        # one chunk: a table is small (tens of rows); a chunk of size 0 is not allowed
+        arr = group.create_array(col.name, shape=(n,), chunks=(max(n, 1),), dtype=dtype,
+                                 dimension_names=(dim,), attributes=attrs, overwrite=True)
+        if n:
+            arr[:] = _values(col, rows)
+
+
 def write_region_table(group: zarr.Group, regions: Sequence[Mapping[str, Any]]) -> None:
     """Write ``regions`` (records as the regions stage makes them) as arrays of ``group``.
 
@@ -84,19 +141,7 @@ def write_region_table(group: zarr.Group, regions: Sequence[Mapping[str, Any]]) 
         One record per region, with the keys of :data:`REGION_COLUMNS` (``bbox`` as one list of
         four).
     """
-    rows = [flat_region(r) for r in regions]
-    n = len(rows)
-    for col in REGION_COLUMNS:
-        attrs: dict[str, Any] = {"long_name": col.long_name}
-        if col.units is not None:
-            attrs["units"] = col.units
-        dtype: Any = str if col.dtype == "str" else col.dtype
-        # one chunk: a table is small (tens of regions); a chunk of size 0 is not allowed
-        arr = group.create_array(col.name, shape=(n,), chunks=(max(n, 1),), dtype=dtype,
-                                 dimension_names=(REGION_DIM,), attributes=attrs,
-                                 overwrite=True)
-        if n:
-            arr[:] = _values(col, rows)
+    write_table(group, REGION_COLUMNS, [flat_region(r) for r in regions], REGION_DIM)
 
 
 def read_table(group: zarr.Group, columns: Sequence[Column]) -> list[dict[str, Any]]:

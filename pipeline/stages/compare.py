@@ -10,7 +10,9 @@
    the per-cell moments of the change grid; the driver adds them in task order (the same sums
    on any number of workers);
 3. the driver computes change, level of detection and significance (``tasks/change.py``, small:
-   cells of centimetres) and writes ``changes/<pair>`` and its quicklook into a new store.
+   cells of centimetres) and writes ``changes/<pair>`` and its quicklook into a new store;
+4. the driver matches the two campaigns' regions in the baseline's frame and measures what
+   happened to each on the change map (``compare_regions``), the table ``regions/<pair>``.
 
 The change store is written under a temporary name beside ``--out`` and moved there when
 complete, so a failed compare leaves no half-written store and the old one stands.
@@ -26,7 +28,13 @@ from typing import Any
 import numpy as np
 
 from furnace_wall.pipeline.runner import Runner
-from furnace_wall.storage.changes import check_out, path_exists, publish_store, write_change
+from furnace_wall.storage.changes import (
+    check_out,
+    path_exists,
+    publish_store,
+    write_change,
+    write_region_changes,
+)
 from furnace_wall.storage.errors import StoreError
 from furnace_wall.storage.maps import TILE, MapLevel
 from furnace_wall.storage.quicklook import quicklook_png
@@ -292,6 +300,17 @@ def run_compare(baseline_url: str, current_url: str, out_url: str, runner: Runne
         level0["rate"] = (change / years).reshape(shape).astype(np.float32)
     observed = np.isfinite(change)
     pair = pair_name(base, cur)
+
+    # 4. regions across the two campaigns
+    from furnace_wall.pipeline.stages.compare_regions import (
+        cell_areas,
+        noise_variance,
+        region_changes,
+    )
+
+    rows, regions_summary = region_changes(
+        base, cur, method, transform, grid, change, noise_variance(moments_b, moments_c),
+        np.broadcast_to(reg, change.shape), cell_areas(surface, grid))
     info: dict[str, Any] = {
         "pair": pair, "baseline": str(baseline_url), "current": str(current_url),
         "method": method, "cell_m": cell_m, "grid": grid.to_dict(),
@@ -318,9 +337,10 @@ def run_compare(baseline_url: str, current_url: str, out_url: str, runner: Runne
         "cells_significant": int(significant.sum()),
         "significant_share": float(significant.sum() / max(int(observed.sum()), 1)),
         "points_baseline": int(moments_b[0].sum()), "points_current": int(moments_c[0].sum()),
+        "regions": regions_summary,
     }
     levels, arrays = _levels(level0, grid)
-    _write(out_url, pair, levels, arrays, info, force)
+    _write(out_url, pair, levels, arrays, info, force, rows)
     return info
 
 
@@ -331,7 +351,7 @@ def _moments_item(item: tuple[str, TileJob, np.ndarray], axis: dict[str, Any], m
 
 
 def _write(out_url: str, pair: str, levels: list[MapLevel], arrays: list[dict[str, np.ndarray]],
-           info: dict[str, Any], force: bool) -> None:
+           info: dict[str, Any], force: bool, rows: list[dict[str, Any]] | None = None) -> None:
     """Write the change store beside ``out_url`` and put it in place when complete."""
     from furnace_wall.pipeline.job import software_versions
 
@@ -340,6 +360,8 @@ def _write(out_url: str, pair: str, levels: list[MapLevel], arrays: list[dict[st
         remove_store(tmp)
     store = FurnaceStore.create(tmp, attrs={"software": software_versions(), "change": info})
     write_change(store, pair, levels, arrays, {"method": info["method"], "pair": pair})
+    if "skipped" not in info.get("regions", {}):
+        write_region_changes(store, pair, rows or [], info["regions"])
     # the quicklook shows change past its level of detection only (the rest as unchanged)
     ql = levels[min(len(levels) - 1, next((i for i, lv in enumerate(levels)
                                            if lv.n_theta <= 2000), len(levels) - 1))]

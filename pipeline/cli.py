@@ -553,6 +553,53 @@ def _compare_lines(info: dict) -> list[str]:
     return lines
 
 
+class HistoryFormat(StrEnum):
+    csv = "csv"
+    json = "json"
+
+
+@app.command()
+def history(
+    stores: Annotated[list[str], typer.Argument(
+        help="Furnace stores of campaigns of one furnace (put in date order).")],
+    method: Annotated[str, typer.Option(
+        "--method", "-m", help="The reference whose regions are followed.")] = "robust",
+    fmt: Annotated[HistoryFormat, typer.Option(
+        "--format", help="csv, or json (records).")] = HistoryFormat.csv,
+    output: Annotated[Path | None, typer.Option(
+        "--output", "-o", help="Write the table here instead of standard output.")] = None,
+    plot: Annotated[Path | None, typer.Option(
+        "--plot", help="Also draw each region's depth against date into this PNG "
+        "(needs matplotlib).")] = None,
+    scheduler: SchedulerOpt = None, workers: WorkersOpt = None,
+) -> None:
+    """Regions through N campaigns: one row per region and campaign (track, date, area,
+    depths, volume), as CSV or JSON records, and optionally a PNG of depth against date."""
+    from furnace_wall.pipeline.history import format_history, region_history
+
+    if plot is not None:
+        # matplotlib's absence said before the work
+        import importlib.util
+
+        if importlib.util.find_spec("matplotlib") is None:
+            from furnace_wall.storage.errors import StoreError
+
+            raise StoreError("--plot needs matplotlib (pip install matplotlib, or "
+                             "'furnace-wall[plots]')")
+    with _runner(scheduler or "threads", None, workers, None) as runner:
+        rows, _info = region_history(stores, runner, method=method)
+    data = format_history(rows, fmt.value).encode()
+    if plot is not None:
+        from furnace_wall.storage.plots import history_png
+
+        _write_output(plot, history_png(rows, title=f"region depth, {method} reference"))
+    if output is not None:
+        _write_output(output, data)
+    else:
+        sys.stdout.buffer.write(data)
+        sys.stdout.buffer.flush()
+
+
 @app.command()
 def info(store: Annotated[str, typer.Argument(help="A furnace store.")]) -> None:
     """What a store holds."""

@@ -128,6 +128,8 @@ class JobConfig:
                      "the same maps on any number of workers.")
     date: str | None = _key(None, "", "The campaign's date (ISO `YYYY-MM-DD`, a TOML date or a "
                             "string): turns the change between two stores into a rate.")
+    furnace: str | None = _key(None, "", "Which furnace this is, the same for every campaign of "
+                               "it: `furnace history` refuses stores of different furnaces.")
     ingest: IngestParams = field(default_factory=IngestParams)
     sections: SectionParams = field(default_factory=SectionParams)
     circles: CircleParams = field(default_factory=CircleParams)
@@ -146,6 +148,7 @@ class JobConfig:
         d.pop("store")
         d.pop("name")
         d.pop("date")  # when it was scanned does not change the map
+        d.pop("furnace")
         return d
 
     def replace(self, **changes: Any) -> JobConfig:
@@ -245,6 +248,9 @@ def build_config(
     except (TypeError, ValueError, OverflowError):
         raise JobError(f"{where}: [job] seed must be an integer") from None
     date = _job_date(job.pop("date", None), where)
+    furnace = job.pop("furnace", None)
+    if furnace is not None and (not isinstance(furnace, str) or not furnace.strip()):
+        raise JobError(f"{where}: [job] furnace must be a non-empty string")
     if job:
         raise JobError(f"{where}: unknown key(s) in [job]: {sorted(job)}")
     tables: dict[str, Any] = {}
@@ -260,6 +266,7 @@ def build_config(
         methods=tuple(dict.fromkeys(methods)),
         seed=seed,
         date=date,
+        furnace=furnace,
         **tables,
     )
     validate(cfg, where)

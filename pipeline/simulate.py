@@ -140,10 +140,17 @@ def write_epochs(
         raise JobError(f"--epochs: {exc}") from None
     out = Path(out)
     written = []
+    # the repair depth scaled as the patches' depths are, so that a small furnace has regions
+    # to follow from campaign to campaign
+    from furnace_wall.tasks.regions import DEFAULT_MIN_DEPTH_M
+
+    tables = ({"regions": {"min_depth_m": round(DEFAULT_MIN_DEPTH_M * scale, 4)}}
+              if scale < 1.0 else None)
     for k, sim in enumerate(series.epochs):
         name = f"{preset}-seed{seed}-epoch{k}"
         written.append(_write_files(out / f"epoch-{k}", sim, name, methods or ["robust"],
-                                    datetime.date.fromisoformat(series.dates[k]), progress))
+                                    datetime.date.fromisoformat(series.dates[k]), progress,
+                                    furnace=f"{preset}-seed{seed}", tables=tables))
     change = out / "change-truth.json"
     tmp = change.with_suffix(".json.partial")
     tmp.write_text(json.dumps(series.change_truth, indent=1))
@@ -152,7 +159,8 @@ def write_epochs(
 
 
 def _write_files(out: Path, sim: Any, name: str, methods: list[str], date: Any,
-                 progress: Any) -> SimulationFiles:
+                 progress: Any, furnace: str | None = None,
+                 tables: dict[str, dict[str, Any]] | None = None) -> SimulationFiles:
     """One campaign's scans, truth.json and dated job.toml under ``out``."""
     (out / "scans").mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
@@ -183,5 +191,6 @@ def _write_files(out: Path, sim: Any, name: str, methods: list[str], date: Any,
         "methods": methods,
         "seed": sim.seed,
         "date": date,
-    }))
+        **({"furnace": furnace} if furnace else {}),
+    }, tables))
     return SimulationFiles(out, paths, truth, job, total)

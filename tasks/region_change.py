@@ -204,3 +204,83 @@ def match_record(number: int, baseline: Mapping[str, Any] | None,
 def summary_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, int]:
     """How many rows of each status (every status, 0 when none)."""
     return {s: sum(1 for r in rows if r["status"] == s) for s in STATUSES}
+
+
+def paint(grid: LabelGrid, theta_rad: np.ndarray, z_m: np.ndarray, ids: np.ndarray
+          ) -> np.ndarray:
+    """A label image on ``grid`` of map points carried there (each pixel the id of a point
+    nearest its centre; later points win where two land on one pixel)."""
+    img = np.zeros((grid.n_z, grid.n_theta), dtype=np.int64)
+    i = np.rint((np.asarray(z_m) - grid.z0_m) / grid.dz_m)
+    j = np.rint((np.mod(theta_rad, 2 * math.pi) - grid.theta0_rad) / grid.dtheta_rad)
+    ok = np.isfinite(i) & np.isfinite(j) & (i >= 0) & (i < grid.n_z)
+    img[i[ok].astype(np.int64), np.mod(j[ok], grid.n_theta).astype(np.int64)] = ids[ok]
+    return img
+
+
+@dataclass(frozen=True, slots=True)
+class Epoch:
+    """One campaign's regions in the baseline's frame: its records and every region's
+    footprint (theta, z) there."""
+
+    records: Sequence[Mapping[str, Any]]
+    footprints: Mapping[int, tuple[np.ndarray, np.ndarray]]
+
+
+def track_regions(epochs: Sequence[Epoch], grid: LabelGrid, min_share: float = MIN_SHARE
+                  ) -> list[dict[int, int]]:
+    """Per epoch, region id -> track number: a region continues the track of the region of
+    the previous epoch it matches (``match_regions`` on the footprints, all in the baseline's
+    frame on ``grid``); of several matching one, the one overlapping most continues it and the
+    others start tracks of their own, as does every unmatched region. Tracks are numbered in
+    order of appearance (epoch, then the epoch's table order)."""
+    out: list[dict[int, int]] = []
+    next_track = 1
+    prev: Epoch | None = None
+    prev_img = None
+    for ep in epochs:
+        tracks: dict[int, int] = {}
+        img = paint(grid, *_stack(ep))
+        if prev is None:
+            pairs = [(0, int(r["id"])) for r in ep.records]
+            over: dict[tuple[int, int], int] = {}
+        else:
+            # both painted on the baseline's grid: overlaps and footprints in its pixels
+            over = overlaps(img.reshape(-1), prev_img.reshape(-1))
+            pix_c = _pixel_counts(img)
+            pix_b = _pixel_counts(prev_img)
+            pairs = [p for p in match_regions(prev.records, ep.records, over, pix_c, pix_b,
+                                              min_share) if p[1]]
+        taken: dict[int, tuple[int, int]] = {}  # previous id -> (overlap, current id)
+        for b, c in pairs:
+            if b and (b not in taken or over[(c, b)] > taken[b][0]):
+                taken[b] = (over[(c, b)], c)
+        heirs = {c: b for b, (_n, c) in taken.items()}
+        for _b, c in pairs:
+            if c in heirs:
+                tracks[c] = out[-1][heirs[c]]
+            else:
+                tracks[c] = next_track
+                next_track += 1
+        out.append(tracks)
+        prev, prev_img = ep, img
+    return out
+
+
+def _pixel_counts(img: np.ndarray) -> dict[int, int]:
+    ids, counts = np.unique(img[img > 0], return_counts=True)
+    return {int(i): int(n) for i, n in zip(ids, counts, strict=True)}
+
+
+def _stack_ids(ep: Epoch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ids = [np.full(f[0].size, rid, dtype=np.int64) for rid, f in ep.footprints.items()]
+    th = [f[0] for f in ep.footprints.values()]
+    z = [f[1] for f in ep.footprints.values()]
+    if not ids:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    return np.concatenate(ids), np.concatenate(th), np.concatenate(z)
+
+
+def _stack(ep: Epoch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ids, th, z = _stack_ids(ep)
+    return th, z, ids

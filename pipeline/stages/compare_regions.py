@@ -34,7 +34,7 @@ from furnace_wall.tasks.surfaces import surface_class
 LABEL_PIXELS = 16_000_000
 
 
-def _regions(store: FurnaceStore, method: str) -> list[dict[str, Any]] | None:
+def region_records(store: FurnaceStore, method: str) -> list[dict[str, Any]] | None:
     try:
         g = store.root[f"regions/{method}"]
     except KeyError:
@@ -61,7 +61,7 @@ def read_label_level(store: FurnaceStore, method: str) -> tuple[np.ndarray, Labe
     return np.asarray(arr[...], dtype=np.int64), grid
 
 
-def _footprints(records: list[dict[str, Any]], labels: np.ndarray, grid: LabelGrid
+def footprints(records: list[dict[str, Any]], labels: np.ndarray, grid: LabelGrid
                 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """(theta, z) of every region's pixels in its own frame (its box for a region the label
     image holds no ids of)."""
@@ -85,7 +85,7 @@ def region_changes(base: FurnaceStore, cur: FurnaceStore, method: str, transform
     records = {}
     labels = {}
     for what, store in (("baseline", base), ("current", cur)):
-        recs = _regions(store, method)
+        recs = region_records(store, method)
         lab = read_label_level(store, method)
         if recs is None or lab is None:
             return [], {"skipped": f"the {what} store has no {method!r} regions or labels "
@@ -99,9 +99,9 @@ def region_changes(base: FurnaceStore, cur: FurnaceStore, method: str, transform
     # jobs agree)
     ratio = (grid_c.dz_m * grid_c.dtheta_rad) / (grid_b.dz_m * grid_b.dtheta_rad)
 
-    foot_b = _footprints(records["baseline"], lab_b, grid_b)
+    foot_b = footprints(records["baseline"], lab_b, grid_b)
     foot_c = {}
-    for rid, (th, z) in _footprints(records["current"], lab_c, grid_c).items():
+    for rid, (th, z) in footprints(records["current"], lab_c, grid_c).items():
         radius = surface_c.evaluate(th, z)[0] if th.size else np.zeros(0)
         foot_c[rid] = to_baseline(th, z, radius, frame_c, transform, frame_b)
     pix_b = {rid: int(th.size) for rid, (th, _z) in foot_b.items()}

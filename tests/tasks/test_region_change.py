@@ -10,6 +10,7 @@ import pytest
 
 from furnace_wall.tasks.frame import AxisFrame
 from furnace_wall.tasks.region_change import (
+    Epoch,
     LabelGrid,
     bbox_pixels,
     footprint_stats,
@@ -17,9 +18,11 @@ from furnace_wall.tasks.region_change import (
     match_record,
     match_regions,
     overlaps,
+    paint,
     status_of,
     summary_counts,
     to_baseline,
+    track_regions,
 )
 
 N_Z, N_T = 60, 240
@@ -152,3 +155,29 @@ def test_status_and_record():
     assert new["area_change_m2"] == pytest.approx(0.6)
     assert summary_counts([row, new]) == {"new": 1, "grown": 1, "stable": 0, "shrunk": 0,
                                           "repaired": 0}
+
+
+def _epoch(boxes, kinds):
+    img = _image(boxes)
+    ids, theta, z = labelled_pixels(img, GRID)
+    foot = {rid: (theta[ids == rid], z[ids == rid]) for rid in boxes}
+    return Epoch(_records(boxes, kinds), foot)
+
+
+def test_paint_is_the_label_image_back():
+    img = _image({1: (10, 20, 0, 5), 2: (30, 40, 235, 240)})
+    ids, theta, z = labelled_pixels(img, GRID)
+    assert np.array_equal(paint(GRID, theta, z, ids), img)
+
+
+def test_tracks_follow_regions_through_epochs():
+    w = {i: "wearing" for i in range(1, 9)}
+    e0 = _epoch({1: (10, 20, 10, 30), 2: (30, 40, 50, 60)}, w)
+    # 1 grows (renumbered 2), 2 is gone, a new one (1) appears
+    e1 = _epoch({2: (9, 22, 8, 34), 1: (45, 55, 100, 120)}, w)
+    # the new one splits: the larger part (3) continues its track, the smaller (4) starts one
+    e2 = _epoch({1: (9, 22, 8, 34), 3: (45, 55, 100, 112), 4: (45, 55, 114, 120)}, w)
+    tracks = track_regions([e0, e1, e2], GRID)
+    assert tracks[0] == {1: 1, 2: 2}
+    assert tracks[1] == {2: 1, 1: 3}
+    assert tracks[2] == {1: 1, 3: 3, 4: 4}

@@ -254,18 +254,31 @@ def run(
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Working folder.")] = Path("furnace-demo"),
-    points: Annotated[int, typer.Option("--points", help="Simulated points.")] = 3_000_000,
-    scale: Annotated[float, typer.Option("--scale")] = 0.5,
-    seed: Annotated[int, typer.Option("--seed")] = 7,
+    points: Annotated[int | None, typer.Option(
+        "--points", help="Simulated points (of each campaign with --epochs; default 3,000,000, "
+        "300,000 with --epochs).")] = None,
+    scale: Annotated[float | None, typer.Option(
+        "--scale", help="Furnace size (default 0.5, 0.3 with --epochs).")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Default 7 (1 with --epochs).")] = None,
+    epochs: Annotated[int | None, typer.Option(
+        "--epochs", help="Campaigns of one furnace two years apart (2-10): run, compare with "
+        "the first, follow the regions, draw the history.")] = None,
     scheduler: SchedulerOpt = None, workers: WorkersOpt = None,
 ) -> None:
-    """The embedded default: simulate a furnace, process it end to end, say what was found."""
+    """The embedded default: simulate a furnace, process it end to end, say what was found
+    (with --epochs, several campaigns and the change between them)."""
+    if epochs is not None:
+        _demo_epochs(out, epochs, 1 if seed is None else seed, 0.3 if scale is None else scale,
+                     300_000 if points is None else points, scheduler, workers)
+        return
     from furnace_wall.pipeline.config import load_job
     from furnace_wall.pipeline.job import run_job
     from furnace_wall.pipeline.simulate import write_simulation
 
     with _progress() as progress:
-        files = write_simulation(out, preset="furnace", seed=seed, scale=scale, points=points,
+        files = write_simulation(out, preset="furnace", seed=7 if seed is None else seed,
+                                 scale=0.5 if scale is None else scale,
+                                 points=3_000_000 if points is None else points,
                                  progress=progress)
         cfg = load_job(str(files.job))
         # the paper's first method beside the one that separates distortion from deterioration
@@ -275,6 +288,46 @@ def demo(
     _print_summary(summary, "demo: simulated furnace")
     if not STATE["quiet"]:
         _demo_report(cfg, files)
+
+
+def _demo_epochs(out: Path, epochs: int, seed: int, scale: float, points: int,  # noqa: ANN202
+                 scheduler, workers):  # noqa: ANN001
+    from furnace_wall.pipeline.demo_epochs import history_grid, run_epochs_demo
+    from furnace_wall.pipeline.stages.compare_regions import row_line
+    from furnace_wall.storage.changes import read_region_changes
+    from furnace_wall.storage.store import FurnaceStore
+
+    t0 = time.perf_counter()
+    with _progress() as progress, _runner(scheduler, None, workers, progress) as runner:
+        demo = run_epochs_demo(out, runner, epochs=epochs, seed=seed, scale=scale,
+                               points=points, progress=progress)
+    console.print(f"demo: {epochs} simulated campaigns of one furnace "
+                  f"({time.perf_counter() - t0:.0f} s)")
+    for change, info, score, rs in zip(demo.changes, demo.infos, demo.scores,
+                                       demo.region_scores, strict=True):
+        for line in _compare_lines(info):
+            console.print(line)
+        for row in read_region_changes(FurnaceStore.open(change), info["pair"]):
+            console.print(row_line(row))
+        console.print(
+            f"  against the truth  true changes of 1 cm or more found "
+            f"{score['patches_found']}/{score['patches_1cm']} "
+            f"({100 * score['recall_1cm']:.1f} % of their cells), false significant "
+            f"{100 * score['false_significant']:.2f} % of unchanged wall, median error "
+            f"{1000 * score['median_error_m']:.2f} mm, transform "
+            f"{1000 * score['transform_error_m']:.2f} mm / {score['transform_error_deg']:.4f} deg; "
+            f"region status right for {rs['status_agree']}/{rs['eligible']} patches deep "
+            f"enough to be regions")
+    header, lines = history_grid(demo.history)
+    table = Table(title="region history: largest depth (mm) at each campaign")
+    for h in header:
+        table.add_column(h)
+    for line in lines:
+        table.add_row(*line)
+    console.print(table)
+    for what, path in demo.files.items():
+        console.print(f"  {what:<14} {path}")
+    console.print("  view          furnace serve " + " ".join(demo.stores + demo.changes))
 
 
 def _demo_report(cfg, files) -> None:  # noqa: ANN001

@@ -19,6 +19,7 @@ taken along the true wall's normal (radial / sqrt(1 + (W_theta / W)^2 + W_z^2)).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -133,3 +134,72 @@ def _in_patch(pid: int, pair: Mapping[str, Any], cols: np.ndarray, rows: np.ndar
             out |= (np.abs(dth) * r_c < 0.5 * p["width_m"]) & (np.abs(tz - p["z_m"])
                                                                 < 0.5 * p["height_m"])
     return out
+
+
+#: a patch is expected to be a region in a campaign when its core depth is this many times the
+#: repair depth (its edges taper; the map's noise makes a patch at the depth flicker)
+ELIGIBLE_FACTOR = 1.3
+
+
+def score_regions(change_url: str, baseline_url: str, change_truth: Mapping[str, Any],
+                  baseline_truth: Mapping[str, Any], pair_index: int = 0) -> dict[str, Any]:
+    """The region-change table of a change store against the truth's patches: each true patch
+    is given the row of its kind whose centroid is nearest its centre (within half its smaller
+    side, or 10 cm), and its status compared with the truth's (grown, stable, new, repaired).
+
+    ``eligible`` patches are those deep enough (``ELIGIBLE_FACTOR`` times the baseline's repair
+    depth) in every campaign the truth has them in, so that both tables should hold them; a
+    shallower patch may rightly come out as ``new`` (it passed the depth only now)."""
+    from furnace_wall.storage.changes import read_region_changes
+
+    store = FurnaceStore.open(change_url)
+    info = store.attrs["change"]
+    pair_name = change_pairs(store)[0]
+    rows = read_region_changes(store, pair_name)
+    base = FurnaceStore.open(baseline_url)
+    fitted = AxisFrame.from_dict(base.attrs["axis"])
+    true_frame = AxisFrame.from_dict(baseline_truth["axis"])
+    surface = surface_class(info["method"]).from_params(base.read_reference(info["method"]))
+    min_depth = float(base.root[f"regions/{info['method']}"].attrs["min_depth_m"])
+    pair = change_truth["pairs"][pair_index]
+    geometry = {p["id"]: p for key in ("baseline_wall", "current_wall")
+                for p in pair[key]["patches"]}
+    out = []
+    for p in pair["patches"]:
+        g = geometry[p["id"]]
+        # the patch centre in the fitted frame
+        world = _cell_world(np.array([g["theta_rad"]]), np.array([g["z_m"]]), surface,
+                            true_frame)
+        th, z, _ = fitted.to_cylindrical(world)
+        radius = float(surface.evaluate(th, z)[0][0])
+        reach = max(0.5 * min(g["width_m"], g["height_m"]), 0.1)
+        best, best_d = None, np.inf
+        for r in rows:
+            if r["kind"] != g["kind"]:
+                continue
+            d = math.hypot(radius * _wrap(r["centroid_theta_rad"] - float(th[0])),
+                           r["centroid_z_m"] - float(z[0]))
+            if d < reach and d < best_d:
+                best, best_d = r, d
+        depths = [abs(p[k]) for k in ("depth_baseline_m", "depth_current_m") if p[k] != 0.0]
+        eligible = bool(depths) and min(depths) >= ELIGIBLE_FACTOR * min_depth
+        out.append({"id": p["id"], "status": p["status"], "kind": g["kind"],
+                    "depth_baseline_m": p["depth_baseline_m"],
+                    "depth_current_m": p["depth_current_m"], "eligible": eligible,
+                    "found": best is not None, "found_status": best["status"] if best else None,
+                    "row": best["match"] if best else None})
+    el = [o for o in out if o["eligible"]]
+    matched_rows = {o["row"] for o in out if o["row"] is not None}
+    return {
+        "patches": out,
+        "eligible": len(el),
+        "eligible_found": sum(o["found"] for o in el),
+        "status_agree": sum(o["found_status"] == o["status"] for o in el),
+        "rows": len(rows),
+        "rows_without_patch": len(rows) - len(matched_rows),
+        "min_depth_m": min_depth,
+    }
+
+
+def _wrap(a: float) -> float:
+    return float((a + math.pi) % (2 * math.pi) - math.pi)

@@ -12,14 +12,14 @@ from typing import Any
 
 from furnace_wall.storage.errors import StoreError
 
-#: tracks drawn at most (the deepest at the last campaign that saw them)
-MAX_TRACKS = 20
-_KIND_STYLE = {"wearing": "-", "scaffolding": "--"}
+#: tracks drawn at most per kind (those seen by the most campaigns, then the deepest)
+MAX_TRACKS = 15
+KINDS = ("wearing", "scaffolding")
 
 
 def history_png(rows: Sequence[Mapping[str, Any]], *, title: str = "region depth") -> bytes:
-    """Largest depth (mm) of every track against date, one line a track (wearing solid,
-    scaffolding dashed), labelled with its number.
+    """Largest depth (mm) of every track against date: one panel per kind, one line a track,
+    its number at its last point.
 
     Raises
     ------
@@ -43,20 +43,24 @@ def history_png(rows: Sequence[Mapping[str, Any]], *, title: str = "region depth
         series.setdefault(int(r["track"]), []).append(
             (datetime.date.fromisoformat(str(r["date"])), 1000.0 * float(d)))
         kinds[int(r["track"])] = str(r["kind"])
-    shown = sorted(series, key=lambda t: -series[t][-1][1])[:MAX_TRACKS]
-    fig, ax = plt.subplots(figsize=(8, 5), dpi=100)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5), dpi=100, sharex=True)
     try:
-        for t in sorted(shown):
-            pts = sorted(series[t])
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], _KIND_STYLE.get(kinds[t], "-"),
-                    marker="o", label=f"{t} {kinds[t]}")
-        ax.set_xlabel("campaign date")
-        ax.set_ylabel("largest depth (mm)")
-        more = len(series) - len(shown)
-        ax.set_title(title + (f" ({more} shallower tracks not drawn)" if more > 0 else ""))
-        ax.grid(True, alpha=0.3)
-        if shown:
-            ax.legend(title="track", fontsize=8, ncol=2, loc="best")
+        for ax, kind in zip(axes, KINDS, strict=True):
+            mine = [t for t in series if kinds[t] == kind]
+            shown = sorted(mine, key=lambda t: (-len(series[t]), -max(v for _d, v in
+                                                                      series[t])))[:MAX_TRACKS]
+            for t in sorted(shown):
+                pts = sorted(series[t])
+                (line,) = ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=4)
+                ax.annotate(str(t), pts[-1], textcoords="offset points", xytext=(5, 0),
+                            fontsize=8, color=line.get_color(), va="center")
+            more = len(mine) - len(shown)
+            ax.set_title(f"{kind}: {len(shown)} tracks" + (f" ({more} more not drawn)"
+                                                            if more > 0 else ""), fontsize=10)
+            ax.set_xlabel("campaign date")
+            ax.set_ylabel("largest depth (mm)")
+            ax.grid(True, alpha=0.3)
+        fig.suptitle(title)
         fig.autofmt_xdate()
         buf = io.BytesIO()
         fig.savefig(buf, format="png")

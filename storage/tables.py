@@ -75,7 +75,7 @@ def _pair_columns(stem: str, units: str, what: str) -> tuple[Column, ...]:
 #: CSV and JSON outputs'); positions are in the baseline's map frame
 MATCH_COLUMNS = (
     Column("match", "int32", None, "row number"),
-    Column("status", "str", None, "new, grown, stable, shrunk or repaired"),
+    Column("status", "str", None, "new, grown, stable, shrunk, repaired or unmeasured"),
     Column("kind", "str", None, "wearing or scaffolding"),
     Column("baseline_id", "int32", None, "region id in the baseline's table, 0 = none"),
     Column("current_id", "int32", None, "region id in the current campaign's table, 0 = none"),

@@ -13,10 +13,12 @@ with no match *new*.
 
 Whether a matched region *grew*, stayed *stable* or *shrank* is read from the change map over
 the union of the two footprints, not from the two tables (each store measures its regions
-against its own reference): growth = the mean change of the footprint's cells, signed so that
-+ is deeper wear or thicker scaffolding, against the region's level of detection
-1.96 sqrt(sum of the cells' noise variances) / cells + the registration term (its median over
-the cells: the registration's error is shared by neighbouring cells and does not average out).
+against its own reference): growth = the mean change of the footprint's cells (stray cells
+trimmed), signed so that + is deeper wear or thicker scaffolding, against the region's level of
+detection: 1.96 times the mean's standard error (the larger of the cells' noise and their
+spread) + the registration term (its median over the cells: the registration's error is shared
+by neighbouring cells and does not average out). A footprint with no cell observed by both
+campaigns is *unmeasured*.
 """
 
 from __future__ import annotations
@@ -34,7 +36,9 @@ from furnace_wall.tasks.frame import AxisFrame
 #: the least overlap, as a share of the smaller footprint, that makes two regions one
 MIN_SHARE = 0.1
 LOD_Z = 1.96
-STATUSES = ("new", "grown", "stable", "shrunk", "repaired")
+#: cells of a footprint farther than this many robust sigmas from its median change are strays
+TRIM = 4.0
+STATUSES = ("new", "grown", "stable", "shrunk", "repaired", "unmeasured")
 #: + = growth for each kind (change is + away from the axis)
 GROWTH_SIGN = {"wearing": 1.0, "scaffolding": -1.0}
 
@@ -141,30 +145,47 @@ def footprint_stats(cells: np.ndarray, change_m: np.ndarray, noise_var_m2: np.nd
                     ) -> dict[str, float | int]:
     """The change over a footprint's change cells (flat indices), signed by ``sign`` (+ =
     growth): mean, largest, volume (sum of change x cell area, m^3) and the level of
-    detection of the mean; NaN without an observed cell."""
+    detection of the mean; NaN without an observed cell.
+
+    Cells farther than ``TRIM`` robust sigmas from the footprint's median change are left out
+    (a stray point of a pipe or the platform in a cell of two points). The mean's standard
+    error is the larger of the cells' noise, sqrt(sum var) / n, and their spread, sd / sqrt(n)
+    (what the noise model misses: relief sampled at other points, an as-built step); the
+    level of detection is 1.96 times it plus the registration term's median over the cells.
+    """
     cells = np.unique(np.asarray(cells, dtype=np.int64))
     cells = cells[cells >= 0]
     c = change_m[cells]
     ok = np.isfinite(c)
+    if np.count_nonzero(ok) > 3:
+        med = float(np.median(c[ok]))
+        mad = 1.4826 * float(np.median(np.abs(c[ok] - med)))
+        ok &= np.abs(c - med) <= TRIM * max(mad, math.sqrt(float(np.median(
+            noise_var_m2[cells][ok]))))
     n = int(np.count_nonzero(ok))
     if n == 0:
         return {"cells": 0, "growth_mean_m": math.nan, "growth_max_m": math.nan,
                 "growth_volume_m3": math.nan, "growth_lod_m": math.nan}
     g = sign * c[ok]
-    lod = (LOD_Z * math.sqrt(float(np.nansum(noise_var_m2[cells][ok]))) / n
-           + float(np.median(np.broadcast_to(registration_m, change_m.shape)[cells][ok])))
+    se = math.sqrt(float(np.nansum(noise_var_m2[cells][ok]))) / n
+    se = max(se, float(np.std(g, ddof=1)) / math.sqrt(n) if n > 1 else math.inf)
+    lod = LOD_Z * se + float(np.median(np.broadcast_to(registration_m,
+                                                        change_m.shape)[cells][ok]))
     return {"cells": n, "growth_mean_m": float(g.mean()), "growth_max_m": float(g.max()),
             "growth_volume_m3": float(np.sum(g * cell_area_m2[cells][ok])),
             "growth_lod_m": float(lod)}
 
 
 def status_of(baseline_id: int, current_id: int, growth_mean_m: float, lod_m: float) -> str:
-    """new, repaired, or (matched) grown / shrunk past the level of detection, else stable."""
+    """new, repaired, or (matched) grown / shrunk past the level of detection, stable within
+    it, unmeasured when no cell of the footprint has points of both campaigns."""
     if not baseline_id:
         return "new"
     if not current_id:
         return "repaired"
-    if not math.isfinite(growth_mean_m) or abs(growth_mean_m) <= lod_m:
+    if not math.isfinite(growth_mean_m):
+        return "unmeasured"
+    if abs(growth_mean_m) <= lod_m:
         return "stable"
     return "grown" if growth_mean_m > 0 else "shrunk"
 

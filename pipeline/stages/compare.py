@@ -304,12 +304,12 @@ def run_compare(baseline_url: str, current_url: str, out_url: str, runner: Runne
     # 4. regions across the two campaigns
     from furnace_wall.pipeline.stages.compare_regions import (
         cell_areas,
-        noise_variance,
+        region_cells,
         region_changes,
     )
 
     rows, regions_summary = region_changes(
-        base, cur, method, transform, grid, change, noise_variance(moments_b, moments_c),
+        base, cur, method, transform, grid, *region_cells(moments_b, moments_c),
         np.broadcast_to(reg, change.shape), cell_areas(surface, grid))
     info: dict[str, Any] = {
         "pair": pair, "baseline": str(baseline_url), "current": str(current_url),

@@ -153,14 +153,28 @@ def cell_areas(surface: Any, grid: ChangeGrid) -> np.ndarray:
     return np.asarray(radius) * grid.cell_theta_rad * grid.cell_z_m
 
 
-def noise_variance(moments_b: np.ndarray, moments_c: np.ndarray) -> np.ndarray:
-    """Per cell s_b^2 / n_b + s_c^2 / n_c (metres^2), NaN where a campaign has too few points."""
+#: points of each campaign a cell needs to count in a region's change
+REGION_MIN_POINTS = 2
+
+
+def region_cells(moments_b: np.ndarray, moments_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell the change and its noise variance for the regions' sums: every cell with
+    ``REGION_MIN_POINTS`` points of each campaign (a region's mean pools many cells; the change
+    map's cells need 4 of each, which the sparse upper wall of a small furnace seldom has). The
+    variance is s_b^2 / n_b + s_c^2 / n_c with each campaign's median cell variance for s^2
+    (a cell's own, of two or three points, is too rough to weigh by)."""
     from furnace_wall.tasks.change import mean_var
 
-    _mb, vb, nb = mean_var(moments_b)
-    _mc, vc, nc = mean_var(moments_c)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return vb / nb + vc / nc
+    out = []
+    for m in (moments_b, moments_c):
+        n = m[0]
+        enough = n >= REGION_MIN_POINTS
+        mean = np.where(enough, m[1] / np.maximum(n, 1.0), np.nan)
+        _mean, var, _n = mean_var(m)
+        s2 = float(np.nanmedian(var)) if np.any(np.isfinite(var)) else 0.0
+        out.append((mean, np.where(enough, s2 / np.maximum(n, 1.0), np.nan)))
+    (mb, ub), (mc, uc) = out
+    return mc - mb, ub + uc
 
 
 def counts_line(summary: Mapping[str, Any]) -> str:
@@ -175,12 +189,15 @@ def _mm(v: Any) -> str:
 
 
 def row_line(row: Mapping[str, Any]) -> str:
-    """One row of the region-change table as a line of ``furnace compare``'s output."""
+    """One row of the region-change table as a line of ``furnace compare``'s output: status,
+    kind, ids (baseline -> current), centroid, area change, growth past its level of detection
+    and the volume it made (litres)."""
     ids = f"{row['baseline_id'] or '-'}->{row['current_id'] or '-'}"
     area = row.get("area_change_m2")
     area_s = "-" if area is None or not math.isfinite(area) else f"{area:+.3f} m2"
-    return (f"    {row['match']:>3} {row['status']:<8} {row['kind']:<11} {ids:<9} "
-            f"theta {math.degrees(row['centroid_theta_rad']):6.1f} deg z "
-            f"{row['centroid_z_m']:6.2f} m  area {area_s:<11} growth "
-            f"{_mm(row['growth_mean_m'])} mm (lod {_mm(row['growth_lod_m'])[1:]}, max "
-            f"{_mm(row['growth_max_m'])}) volume {_mm(row['growth_volume_m3'])} l")
+    lod = row.get("growth_lod_m")
+    lod_s = "" if lod is None or not math.isfinite(lod) else f" (lod {1000 * lod:.1f})"
+    return (f"  {row['match']:>3} {row['status']:<10} {row['kind']:<11} {ids:<8} at "
+            f"{math.degrees(row['centroid_theta_rad']):5.1f} deg {row['centroid_z_m']:6.2f} m"
+            f"  area {area_s:<10} growth {_mm(row['growth_mean_m'])} mm{lod_s:<11} volume "
+            f"{_mm(row['growth_volume_m3'])} l")

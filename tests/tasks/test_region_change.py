@@ -116,19 +116,24 @@ def test_footprint_stats_against_naive_sums():
     n = 50
     change = rng.normal(0.004, 0.002, n)
     change[7] = np.nan
+    change[12] = 0.2  # a stray cell: a pipe's point
     var = rng.uniform(1e-7, 4e-7, n)
     reg = rng.uniform(5e-4, 9e-4, n)
     area = rng.uniform(0.002, 0.003, n)
-    cells = np.array([1, 2, 3, 7, 7, 10, 11, 12, -1])  # repeats and -1 count once / never
+    cells = np.array([1, 2, 3, 7, 7, 10, 11, 12, 13, 14, -1])  # repeats count once, -1 never
     s = footprint_stats(cells, change, var, reg, area, -1.0)
-    use = [1, 2, 3, 10, 11, 12]
+    use = [1, 2, 3, 10, 11, 13, 14]
     g = -change[use]
-    assert s["cells"] == 6
+    assert s["cells"] == 7
     assert s["growth_mean_m"] == pytest.approx(g.mean())
     assert s["growth_max_m"] == pytest.approx(g.max())
     assert s["growth_volume_m3"] == pytest.approx(float((g * area[use]).sum()))
-    naive_lod = 1.96 * math.sqrt(var[use].sum()) / 6 + float(np.median(reg[use]))
-    assert s["growth_lod_m"] == pytest.approx(naive_lod)
+    se = max(math.sqrt(var[use].sum()) / 7, float(np.std(g, ddof=1)) / math.sqrt(7))
+    assert s["growth_lod_m"] == pytest.approx(1.96 * se + float(np.median(reg[use])))
+    # noise larger than the spread: the noise sets the level
+    quiet = np.full(n, 0.003)
+    q = footprint_stats(np.arange(20), quiet, np.full(n, 1e-5), np.zeros(n), area, 1.0)
+    assert q["growth_lod_m"] == pytest.approx(1.96 * math.sqrt(20 * 1e-5) / 20)
     empty = footprint_stats(np.array([7]), change, var, reg, area, 1.0)
     assert empty["cells"] == 0 and math.isnan(empty["growth_mean_m"])
 
@@ -139,6 +144,7 @@ def test_status_and_record():
     assert status_of(2, 3, 0.002, 0.001) == "grown"
     assert status_of(2, 3, -0.002, 0.001) == "shrunk"
     assert status_of(2, 3, 0.0009, 0.001) == "stable"
+    assert status_of(2, 3, math.nan, math.nan) == "unmeasured"
     b = {"id": 2, "kind": "wearing", "area_m2": 0.5, "max_depth_m": 0.03, "mean_depth_m": 0.01,
          "volume_m3": 0.004}
     c = {"id": 5, "kind": "wearing", "area_m2": 0.6, "max_depth_m": 0.04, "mean_depth_m": 0.012,
@@ -154,7 +160,7 @@ def test_status_and_record():
     assert new["status"] == "new" and math.isnan(new["area_baseline_m2"])
     assert new["area_change_m2"] == pytest.approx(0.6)
     assert summary_counts([row, new]) == {"new": 1, "grown": 1, "stable": 0, "shrunk": 0,
-                                          "repaired": 0}
+                                          "repaired": 0, "unmeasured": 0}
 
 
 def _epoch(boxes, kinds):

@@ -2,7 +2,8 @@
 
 For each seed: two campaigns of the ``furnace`` preset two years apart (``write_epochs``), each
 run through the pipeline (``robust`` reference), compared, and scored against the change truth
-(``furnace_wall.pipeline.evaluate_change``). Writes ``benchmarks/results/change.json``.
+(``furnace_wall.pipeline.evaluate_change``: the change map, and the region table's statuses
+against the patches'). Writes ``benchmarks/results/change.json``.
 
     python benchmarks/bench_change.py --seeds 1 2 --scale 0.3 --points 300000 --work /tmp/bench-change
 """
@@ -15,7 +16,7 @@ import time
 from pathlib import Path
 
 from furnace_wall.pipeline.config import load_job
-from furnace_wall.pipeline.evaluate_change import score_change
+from furnace_wall.pipeline.evaluate_change import score_change, score_regions
 from furnace_wall.pipeline.job import run_job
 from furnace_wall.pipeline.runner import Runner
 from furnace_wall.pipeline.simulate import write_epochs
@@ -46,6 +47,11 @@ def one_seed(work: Path, seed: int, scale: float, points: int, scheduler: str) -
     base_truth = json.loads(files.epochs[0].truth.read_text())
     score = score_change(out, stores[0], truth, base_truth, 0)
     score.pop("alignment")
+    regions = score_regions(out, stores[0], truth, base_truth, 0)
+    score["regions_eligible"] = regions["eligible"]
+    score["regions_found"] = regions["eligible_found"]
+    score["regions_status_agree"] = regions["status_agree"]
+    score["region_patches"] = regions["patches"]
     return {"seed": seed, **score, **times}
 
 
@@ -62,7 +68,8 @@ def main() -> None:
     result = {"scale": args.scale, "points_per_epoch": args.points, "bars": BARS, "seeds": rows}
     args.out.write_text(json.dumps(result, indent=1))
     keys = ["recall_1cm", "patches_found", "patches_1cm", "false_significant", "median_error_m",
-            "median_error_changed_m", "transform_error_m", "transform_error_deg", "compare_s"]
+            "median_error_changed_m", "transform_error_m", "transform_error_deg",
+            "regions_eligible", "regions_status_agree", "compare_s"]
     print("seed " + " ".join(f"{k:>22}" for k in keys))
     for r in rows:
         print(f"{r['seed']:>4} " + " ".join(f"{r[k]:>22.5g}" for k in keys))

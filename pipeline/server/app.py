@@ -58,7 +58,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from furnace_wall.pipeline.server.auth import ALL_FURNACES, TokenTable
 from furnace_wall.pipeline.server.registry import GONE, Furnace, FurnaceRegistry, MapSource
 from furnace_wall.pipeline.server.tilejson import tilejson
-from furnace_wall.pipeline.server.tiles import ChunkCache, encode_png, render_tile, sample_value
+from furnace_wall.pipeline.server.tiles import (
+    ChunkCache,
+    encode_png,
+    render_change_tile,
+    render_tile,
+    sample_value,
+)
 from furnace_wall.storage.errors import JobError
 from furnace_wall.storage.map_chunks import MapChunkError
 from furnace_wall.tasks.colormap import colorize, lookup_table
@@ -457,8 +463,13 @@ def create_app(stores: Sequence[str], tokens_file: str | None = None, *,
 
             def body() -> bytes:
                 with state.reading(fid):
-                    rgba = render_tile(src.arrays[window.level], window, vmax_m=vmax,
-                                       cache=state.cache, key=src.cache_key(window.level))
+                    if src.layer == "change":
+                        rgba = render_change_tile(
+                            src.arrays[window.level], src.significant[window.level], window,
+                            vmax_m=vmax, cache=state.cache, key=src.cache_key(window.level))
+                    else:
+                        rgba = render_tile(src.arrays[window.level], window, vmax_m=vmax,
+                                           cache=state.cache, key=src.cache_key(window.level))
                 return encode_png(rgba)
 
             return state.cached(etag, request, body, "image/png")

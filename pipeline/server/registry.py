@@ -24,6 +24,7 @@ once after a chunk read failed):
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -95,6 +96,10 @@ class MapSource:
     regions: tuple[dict[str, Any], ...] = field(repr=False)
     attrs: dict[str, Any] = field(repr=False)
     load_id: int = 0  # which load of the store this is (cache keys only, never ETags)
+    #: "difference" (a run's map) or "change" (a change store's change between campaigns)
+    layer: str = "difference"
+    #: per level, the change layer's ``significant`` arrays (empty for a difference map)
+    significant: tuple[MapArray, ...] = field(default=(), repr=False)
 
     def cache_key(self, level: int) -> tuple[str, str, str, int, int]:
         return (self.furnace_id, self.method, self.version, self.load_id, level)
@@ -124,12 +129,57 @@ class MapSource:
                 "unit_theta_rad": top.pixel_theta_rad,
             },
             "n_regions": len(self.regions),
+            "layer": self.layer,
+            **({"change": {k: self.attrs.get(k) for k in ("pair", "baseline", "current",
+                                                          "dates", "years")}}
+               if self.layer == "change" else {}),
         }
 
 
+#: the stage that completes a change store (``furnace compare``), and the method name its
+#: change layer is served under
+CHANGE_STAGE = "compare"
+CHANGE_METHOD = "change"
+
+
 def served_methods(store: FurnaceStore) -> list[str]:
-    """The methods whose maps are complete (none while the maps stage has not finished)."""
+    """The methods whose maps are complete (none while the maps stage has not finished); a
+    complete change store has the one ``change`` layer."""
+    if "change" in store.attrs:
+        return [CHANGE_METHOD] if store.is_complete(CHANGE_STAGE) else []
     return store.methods() if store.is_complete(MAPS_STAGE) else []
+
+
+def _change_source(store: FurnaceStore, furnace_id: str, version: str, load_id: int,
+                   url: str) -> MapSource:
+    """The change layer of a change store: its pair's pyramid of ``change`` and
+    ``significant``."""
+    from furnace_wall.storage.changes import change_pairs
+    from furnace_wall.storage.maps import MapLevel
+
+    pairs = change_pairs(store)
+    if not pairs:
+        raise StoreError(f"{url}: a change store without changes/")
+    pair = pairs[0]
+    g = store.root[f"changes/{pair}"]
+    meta = dict(g.attrs.get("furnace_change", {}))
+    z_min = float(meta.get("z_min_m", 0.0))
+    try:
+        levels = [MapLevel(int(lv["level"]), int(lv["shape"][0]), int(lv["shape"][1]), z_min,
+                           float(lv["pixel_z_m"]), float(lv["pixel_theta_rad"]))
+                  for lv in meta.get("levels", [])]
+        grid = TileGrid.from_levels(levels)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StoreError(f"{url}: changes/{pair}: {exc}") from exc
+    change = tuple(g[f"{m.level}/change"] for m in grid.levels)
+    significant = tuple(g[f"{m.level}/significant"] for m in grid.levels)
+    for m, a in zip(grid.levels, change, strict=True):
+        if tuple(a.shape) != (m.n_z, m.n_theta):
+            raise StoreError(f"{url}: changes/{pair}/{m.level}: shape {a.shape} is not the "
+                             f"recorded {(m.n_z, m.n_theta)}")
+    info = dict(store.attrs.get("change", {}))
+    return MapSource(furnace_id, CHANGE_METHOD, version, grid, change, (), info, load_id,
+                     layer="change", significant=significant)
 
 
 def _content_version(store: FurnaceStore, methods: Sequence[str]) -> str:
@@ -139,6 +189,8 @@ def _content_version(store: FurnaceStore, methods: Sequence[str]) -> str:
         return str(version)
     h = hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode())
     for method in methods:
+        if method == CHANGE_METHOD and "change" in attrs:
+            continue  # a change store: its root attributes name the change it holds
         h.update(json.dumps(dict(store.root[f"maps/{method}"].attrs), sort_keys=True,
                             default=str).encode())
     return "h-" + h.hexdigest()[:24]
@@ -211,6 +263,9 @@ class Furnace:
         version = _content_version(store, methods)
         load_id = next(_LOADS)
         maps: dict[str, MapSource] = {}
+        if methods == [CHANGE_METHOD] and "change" in store.attrs:
+            maps[CHANGE_METHOD] = _change_source(store, self.id, version, load_id, self.url)
+            methods = []
         for method in methods:
             try:
                 grid = TileGrid.from_levels(map_levels(store, method))
@@ -232,6 +287,11 @@ class Furnace:
             "segments": attrs.get("segments", []),
             "radius_m": _mean_radius(attrs.get("segments", [])),
         }
+        if "change" in attrs and frame["radius_m"] is None:
+            # a change store: the baseline's mean radius, as its change grid was planned
+            g = attrs["change"].get("grid", {})
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                frame["radius_m"] = float(g["cell_z_m"]) * int(g["n_theta"]) / (2 * math.pi)
         return _Snapshot(version, maps, frame)
 
     def _refresh_if_due(self) -> None:

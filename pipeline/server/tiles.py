@@ -68,6 +68,7 @@ __all__ = [
     "ValueSample",
     "encode_png",
     "read_window",
+    "render_change_tile",
     "render_tile",
     "sample_value",
     "wrap_angle",
@@ -340,6 +341,35 @@ def render_tile(array: MapArray, window: TileWindow, *, vmax_m: float,
         h, w = block.shape
         diff[window.dst_row0:window.dst_row0 + h, :w] = block[::-1]
     return colorize(diff, vmax_m=vmax_m)
+
+
+#: RGBA of a change cell observed by both campaigns whose change is within its level of
+#: detection: a neutral grey, apart from the diverging colours of real change
+NOT_SIGNIFICANT_RGBA = (185, 185, 185, 255)
+
+
+def render_change_tile(change: MapArray, significant: MapArray, window: TileWindow, *,
+                       vmax_m: float, cache: ChunkCache | None = None,
+                       key: Hashable = None) -> np.ndarray:
+    """The (256, 256, 4) RGBA tile of a change layer: the change in the diverging colours where
+    it passes its level of detection, ``NOT_SIGNIFICANT_RGBA`` where it does not, transparent
+    where a campaign saw too little (NaN) and in the padding.
+
+    ``change`` and ``significant`` are the level's arrays (``storage.changes``); ``key`` names
+    the change array in the cache (the significance is cached under ``(key, "significant")``).
+    """
+    diff = np.full((TILE, TILE), np.nan, dtype=np.float32)
+    sig = np.zeros((TILE, TILE), dtype=bool)
+    if not window.empty:
+        rows, cols = (window.row_lo, window.row_hi), (window.col_lo, window.col_hi)
+        block = read_window(change, cache, key, rows, cols)
+        flags = read_window(significant, cache, (key, "significant"), rows, cols)
+        h, w = block.shape
+        diff[window.dst_row0:window.dst_row0 + h, :w] = block[::-1]
+        sig[window.dst_row0:window.dst_row0 + h, :w] = flags[::-1] > 0
+    rgba = colorize(diff, vmax_m=vmax_m)
+    rgba[np.isfinite(diff) & ~sig] = NOT_SIGNIFICANT_RGBA
+    return rgba
 
 
 def _png_chunk(tag: bytes, data: bytes) -> bytes:

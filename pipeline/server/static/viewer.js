@@ -139,8 +139,11 @@
       state.tileErrors += 1;
       document.body.dataset.tileErrors = String(state.tileErrors);
     });
+    // a change store's layer: its campaigns' dates, and what grey means
+    const change = rec.layer === "change" && rec.change ?
+      " \u00b7 " + (rec.change.dates || []).join(" to ") + " \u00b7 grey: no significant change" : "";
     tiles.on("load", () => status(state.furnace.id + " \u00b7 " + state.method + " \u00b7 " +
-      rec.shape[0] + " \u00d7 " + rec.shape[1] + " px"));
+      rec.shape[0] + " \u00d7 " + rec.shape[1] + " px" + change));
     tiles.addTo(map);
     map.setMaxBounds(data.pad(0.5));
     map.setMaxZoom(t.max_zoom + 3);
@@ -274,7 +277,8 @@
     div.dataset.differenceM = String(d);
     div.innerHTML = '<div class="title">' + esc(where) + "</div>" +
       '<div class="diff ' + kind[0] + '">' + esc(cm(d)) + "</div>" +
-      '<div class="hint">' + kind[1] + " (" + esc(state.method) + ")</div>";
+      '<div class="hint">' + (state.furnace.maps[state.method].layer === "change" ?
+        "change since the baseline" : kind[1]) + " (" + esc(state.method) + ")</div>";
   }
 
   map.on("click", async (e) => {

@@ -345,7 +345,7 @@ def render_tile(array: MapArray, window: TileWindow, *, vmax_m: float,
 
 #: RGBA of a change cell observed by both campaigns whose change is within its level of
 #: detection: a neutral grey, apart from the diverging colours of real change
-NOT_SIGNIFICANT_RGBA = (185, 185, 185, 255)
+NOT_SIGNIFICANT_RGBA = (140, 140, 140, 255)
 
 
 def render_change_tile(change: MapArray, significant: MapArray, window: TileWindow, *,

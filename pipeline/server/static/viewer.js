@@ -233,11 +233,17 @@
     const v = state.vmax;
     const div = legend.getContainer();
     const marks = [-v, -v / 2, 0, v / 2, v];
+    // a change layer (a change store): the change since the baseline, grey where it is within
+    // its level of detection (pipeline/server/tiles.py NOT_SIGNIFICANT_RGBA)
+    const change = state.furnace && state.method &&
+      (state.furnace.maps[state.method] || {}).layer === "change";
     div.innerHTML =
-      '<div class="title">Difference from the reference (cm)</div>' +
+      '<div class="title">' + (change ? "Change since the baseline (cm)" : "Difference from the reference (cm)") + "</div>" +
       '<img class="bar" src="colormap.png" alt="colour bar">' +
       '<div class="ticks">' + marks.map((m) => "<span>" + esc(signedShort(m * 100)) + "</span>").join("") + "</div>" +
-      '<div class="ends"><span class="s">\u25c0 scaffolding</span><span>healthy</span><span class="w">wearing \u25b6</span></div>' +
+      (change ? '<div class="ends"><span class="s">\u25c0 towards the axis</span><span class="w">away (wear) \u25b6</span></div>' +
+        '<div class="nodata"><i class="ns"></i>no significant change</div>' :
+        '<div class="ends"><span class="s">\u25c0 scaffolding</span><span>healthy</span><span class="w">wearing \u25b6</span></div>') +
       '<div class="nodata"><i></i>not observed</div>';
     div.querySelectorAll(".ticks span").forEach((s, i) => { s.style.left = (i * 25) + "%"; });
   }

@@ -554,7 +554,9 @@ def compare(
     scheduler: SchedulerOpt = None, scheduler_file: SchedulerFileOpt = None,
     workers: WorkersOpt = None,
 ) -> None:
-    """Change between two campaigns: align the current to the baseline, map the change."""
+    """Change between two campaigns: align the current to the baseline, map the change with
+    its level of detection, and say what happened to each region (new, grown, stable, shrunk,
+    repaired)."""
     from furnace_wall.pipeline.stages.compare import run_compare
 
     t0 = time.perf_counter()

@@ -1,5 +1,5 @@
 """The ``furnace`` command line: simulate, ingest, run, demo, evaluate, regions, serve, info,
-compare.
+compare, history.
 
 Bad input exits with status 2 and one line on stderr (``error: WHERE: what``, WHERE the file
 and line, the store or the option); a full disk, a failed furnace of a batch or an internal error

@@ -255,3 +255,12 @@ def test_history_cli_errors_name_the_store(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "bare.zarr" in lines[0] and "fitted axis" in lines[0]
     assert "Traceback" not in proc.stderr
+
+
+def test_demo_epochs_refuses_one_campaign(tmp_path):
+    proc = _run("demo", "--epochs", "1", "--out", str(tmp_path / "demo"), "--scheduler", "sync",
+                timeout=300)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--epochs" in lines[0] and "Traceback" not in proc.stderr
+    assert not any((tmp_path / "demo").glob("epoch-*"))

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from furnace_wall.storage import maps
+from furnace_wall.storage.errors import StoreError
 from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.change import ChangeGrid
 from furnace_wall.tasks.frame import AxisFrame
@@ -48,7 +49,7 @@ def read_label_level(store: FurnaceStore, method: str) -> tuple[np.ndarray, Labe
     try:
         levels = maps.map_levels(store, method)
         lg = store.root[f"maps/{method}/labels/{maps.LABELS}"]
-    except (KeyError, ValueError):
+    except (KeyError, ValueError, StoreError):
         return None
     base = levels[0]
     pick = next((lv for lv in levels if lv.n_z * lv.n_theta <= LABEL_PIXELS), levels[-1])

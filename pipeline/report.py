@@ -63,10 +63,21 @@ def store_info(url: str) -> Iterator[object]:
                f"xarray.open_zarr({url!r}, group='maps/{method}/0')")
         ql = posixpath.join(url, "quicklook", f"{method}.png")
         yield f"    quicklook {ql}"
+    if "change" in a:  # a change store (furnace compare)
+        c = a["change"]
+        yield (f"  change {c.get('pair')}: {c.get('cells_significant', 0):,} of "
+               f"{c.get('cells_observed', 0):,} cells significant; "
+               f"xarray.open_zarr({url!r}, group='changes/{c.get('pair')}/0')")
     if "regions" in store.root:
-        for method in sorted(store.root["regions"].group_keys()):
-            regs = store.root[f"regions/{method}"].attrs.get("regions", [])
-            yield f"  regions {method}: {len(regs)}"
+        for name in sorted(store.root["regions"].group_keys()):
+            g = store.root[f"regions/{name}"]
+            if "matches" in g.attrs:  # a change store's regions across the pair
+                counts = g.attrs.get("settings", {}).get("counts", {})
+                yield (f"  regions {name}: {len(g.attrs['matches'])} rows ("
+                       + ", ".join(f"{n} {k}" for k, n in counts.items() if n) + ")")
+                continue
+            regs = g.attrs.get("regions", [])
+            yield f"  regions {name}: {len(regs)}"
 
 
 def describe_results(url: str, truth_path: str | None = None) -> Iterator[object]:

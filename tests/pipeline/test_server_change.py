@@ -81,3 +81,22 @@ def test_change_layer_tiles_show_significance(tmp_path):
                       params={"theta": 100.5 * 2 * math.pi / N_T, "z": 10.0 + 150.5 * 0.05})
         assert v.status_code == 200
         assert v.json()["difference_m"] == np.float32(ch[150, 100]).item()
+
+
+def test_info_describes_a_change_store(tmp_path):
+    from furnace_wall.pipeline.report import store_info
+    from furnace_wall.storage.changes import write_region_changes
+    from furnace_wall.tasks.region_change import match_record, summary_counts
+
+    url, _level0 = change_store(tmp_path / "change.zarr")
+    stats = {"cells": 9, "growth_mean_m": 0.005, "growth_max_m": 0.01,
+             "growth_volume_m3": 0.002, "growth_lod_m": 0.001}
+    rows = [match_record(1, {"id": 1, "kind": "wearing"}, {"id": 2, "kind": "wearing"}, stats,
+                         (1.0, 11.0), 0.9),
+            match_record(2, {"id": 3, "kind": "scaffolding"}, None, stats, (2.0, 12.0),
+                         math.nan)]
+    st = FurnaceStore.open(url, mode="r+")
+    write_region_changes(st, "bf-2024--bf-2026", rows, {"counts": summary_counts(rows)})
+    lines = [str(x) for x in store_info(url)]
+    assert any(s.startswith("  change bf-2024--bf-2026:") for s in lines)
+    assert "  regions bf-2024--bf-2026: 2 rows (1 grown, 1 repaired)" in lines

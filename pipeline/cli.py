@@ -346,12 +346,15 @@ def evaluate(
     truth: Annotated[str, typer.Option("--truth", help="truth.json written by `furnace simulate`.")],
     methods: Annotated[str | None, typer.Option("--methods", help="Comma-separated (default: all maps).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    measured_only: Annotated[bool, typer.Option(
+        "--measured-only", help="Score only the pixels points fell in (the map before it was "
+        "filled between the points).")] = False,
 ) -> None:
     """Score the maps against the simulator's truth: recall, false alarms, depth error, verdict."""
     from furnace_wall.pipeline.evaluate import evaluate_store
 
     chosen = [m.strip() for m in methods.split(",")] if methods else None
-    scores = evaluate_store(store, truth, chosen)
+    scores = evaluate_store(store, truth, chosen, measured_only=measured_only)
     if as_json:
         sys.stdout.write(json.dumps(scores, indent=1) + "\n")
         return

@@ -148,7 +148,10 @@ def _normal_factor(theta: np.ndarray, z: np.ndarray, segments, model) -> np.ndar
     return np.sqrt(1.0 + (w_t / w) ** 2 + w_z**2)
 
 
-def evaluate_method(store: FurnaceStore, method: str, truth: Mapping[str, Any]) -> dict[str, Any]:
+def evaluate_method(store: FurnaceStore, method: str, truth: Mapping[str, Any], *,
+                    measured_only: bool = False) -> dict[str, Any]:
+    """Scores of one method's map against the truth. ``measured_only`` scores the pixels that
+    points fell in (``point_count`` > 0), the map before it was filled between the points."""
     fitted = AxisFrame.from_dict(store.attrs["axis"])
     true_frame = AxisFrame.from_dict(truth["axis"])
     true_segments = segments_from_dicts(truth["segments"])
@@ -172,7 +175,11 @@ def evaluate_method(store: FurnaceStore, method: str, truth: Mapping[str, Any]) 
     z_all = level.z_centers()
     for r0 in range(0, level.n_z, ROWS_PER_BLOCK):
         r1 = min(level.n_z, r0 + ROWS_PER_BLOCK)
-        d = np.asarray(arr[r0:r1, :], dtype=np.float64)
+        if measured_only:
+            d = maps.read_measured_block(store, method, slice(r0, r1), slice(None))
+            d = d.astype(np.float64)
+        else:
+            d = np.asarray(arr[r0:r1, :], dtype=np.float64)
         obs = np.isfinite(d)
         if not obs.any():
             continue
@@ -285,8 +292,8 @@ def compare_regions(table: Mapping[str, Any], truth: Mapping[str, Any],
             "per_patch": rows}
 
 
-def evaluate_store(url: str, truth_path: str,
-                   methods: Sequence[str] | None = None) -> dict[str, Any]:
+def evaluate_store(url: str, truth_path: str, methods: Sequence[str] | None = None, *,
+                   measured_only: bool = False) -> dict[str, Any]:
     store = FurnaceStore.open(url)
     truth = load_truth(truth_path)
     available = store.methods()
@@ -298,4 +305,6 @@ def evaluate_store(url: str, truth_path: str,
         raise FurnaceError(f"{url}: no map for method(s) {missing} (maps: {available})")
     check_store(store, chosen)
     return {"store": url, "truth": truth_path, "preset": truth.get("preset"),
-            "methods": {m: evaluate_method(store, m, truth) for m in chosen}}
+            "measured_only": measured_only,
+            "methods": {m: evaluate_method(store, m, truth, measured_only=measured_only)
+                        for m in chosen}}

@@ -81,3 +81,18 @@ def test_the_same_map_on_one_and_two_workers(job, tmp_path):
             np.testing.assert_array_equal(maps.difference_array(a, method, lv.level)[:],
                                           maps.difference_array(b, method, lv.level)[:])
         np.testing.assert_array_equal(level0(a, method)[1], level0(b, method)[1])
+
+
+def test_evaluate_scores_the_measured_pixels_alone_when_asked(jobs):
+    from pathlib import Path
+
+    from furnace_wall.pipeline.evaluate import evaluate_method, load_truth
+
+    store = jobs["one"]
+    truth = load_truth(str(Path(store.url).parent / "truth.json"))
+    values, counts = level0(store, "robust")
+    filled = evaluate_method(store, "robust", truth)
+    measured = evaluate_method(store, "robust", truth, measured_only=True)
+    assert filled["observed_pixels"] == int(np.isfinite(values).sum())
+    assert measured["observed_pixels"] == int((counts > 0).sum())
+    assert measured["observed_pixels"] < 0.1 * filled["observed_pixels"]

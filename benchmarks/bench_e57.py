@@ -98,9 +98,9 @@ PROFILED = {
     "libE57 decoding (CompressedVectorReader.read)": "pye57\\.libe57\\.read",
     "grid cells of the records (_cells)": "ingest_e57.py:.*\\(_cells\\)",
     "scatter kernel (scatter_records)": "gridscatter.py:.*\\(scatter_records\\)",
-    "Zarr writes of points (write_points)": "store.py:.*\\(write_points\\)",
+    "Zarr writes of points (ScanPoints.write)": "points_store.py:.*\\(write\\)",
     "sections tiles (read back + slice + stage)": "sections.py:.*\\(stage_tile\\)",
-    "read back for the tiles (read_point_offsets)": "store.py:.*\\(read_point_offsets\\)",
+    "read back for the tiles (ScanPoints.read_offsets)": "points_store.py:.*\\(read_offsets\\)",
 }
 
 

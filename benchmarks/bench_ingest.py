@@ -65,9 +65,9 @@ def slicing_kernel(store_url: str) -> float:
 
     numba.set_num_threads(1)
     store = FurnaceStore.open(store_url)
-    columns, rows, _ = store.scan_shape(0)
+    columns, rows, _ = store.points.shape(0)
     # as the ingest tasks slice: the stored float32 offsets and their origin
-    block, origin = store.read_point_offsets(0, 0, min(columns, 2000))
+    block, origin = store.points.read_offsets(0, 0, min(columns, 2000))
     slice_grid(block[:10], origin=origin)
     times = []
     for _ in range(3):

@@ -240,7 +240,7 @@ _DONE = _Done()
 
 def _complete(store: FurnaceStore, summary: JobSummary, stage: str, info: dict[str, Any]) -> None:
     store.mark_complete(stage, info)
-    store.clear_ledger(stage)
+    store.ledger.clear(stage)
     # the last write of the stage, so outside readers see what it finished
     consolidate(store.url)
     summary.stats.update(info)

@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from furnace_wall.storage.encoding import DENSE, fs_and_path
 from furnace_wall.storage.errors import StoreError
 from furnace_wall.storage.maps import MAP_CODECS, TILE, MapLevel
-from furnace_wall.storage.store import DENSE, FurnaceStore, _fs_and_path, store_exists
+from furnace_wall.storage.store import FurnaceStore, store_exists
 
 CHANGE_CHUNK = 512
 _ARRAYS = {
@@ -94,7 +95,7 @@ def change_pairs(store: FurnaceStore) -> list[str]:
 
 def path_exists(url: str) -> bool:
     """Whether anything (a store, a file, a folder) is at ``url``."""
-    fs, path = _fs_and_path(url)
+    fs, path = fs_and_path(url)
     return bool(fs.exists(path))
 
 
@@ -112,6 +113,6 @@ def check_out(url: str, *, force: bool) -> None:
 
 def publish_store(src: str, dst: str) -> None:
     """Move a complete store from its temporary place to ``dst`` (absent)."""
-    fs, a = _fs_and_path(src)
-    _, b = _fs_and_path(dst)
+    fs, a = fs_and_path(src)
+    _, b = fs_and_path(dst)
     fs.mv(a, b, recursive=True)

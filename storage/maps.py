@@ -25,8 +25,9 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
+from furnace_wall.storage.encoding import DENSE
 from furnace_wall.storage.errors import StoreError
-from furnace_wall.storage.store import DENSE, FurnaceStore
+from furnace_wall.storage.store import FurnaceStore
 
 MAP_CHUNK = 512
 TILE = 256
@@ -35,9 +36,9 @@ COUNT_ARRAY = "point_count"
 
 #: the maps' codec: lz4 on the float32 bytes as they are. A map is about half NaN (pixels no
 #: point fell in), whose runs lz4 finds as repeats of 4 bytes; the byte shuffle of the other bulk
-#: arrays (``furnace_wall.storage.store.BULK_CODECS``) splits each NaN into 4 bytes of 4 planes and the noisy
-#: low bytes of the differences in between break the runs: smaller chunks, decoded faster
-#: (the tile server's reads: ``benchmarks/bench_tiles.py``)
+#: arrays (``furnace_wall.storage.encoding.BULK_CODECS``) splits each NaN into 4 bytes of 4
+#: planes and the noisy low bytes of the differences in between break the runs: smaller chunks,
+#: decoded faster (the tile server's reads: ``benchmarks/bench_tiles.py``)
 MAP_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.noshuffle),)
 
 #: ``furnace_map`` attribute of a map whose writer stores every chunk (see the module docstring)

@@ -76,8 +76,8 @@ class TileJob:
 def tile_jobs(store: FurnaceStore) -> list[TileJob]:
     """One job per Zarr chunk of grid columns of every scan."""
     jobs = []
-    for k in range(store.scan_count()):
-        columns, _rows, chunk = store.scan_shape(k)
+    for k in range(store.points.count()):
+        columns, _rows, chunk = store.points.shape(k)
         jobs += [TileJob(k, c0, min(c0 + chunk, columns)) for c0 in range(0, columns, chunk)]
     return jobs
 
@@ -85,7 +85,7 @@ def tile_jobs(store: FurnaceStore) -> list[TileJob]:
 def sample_tile(job: TileJob, store_url: str, stride: int) -> np.ndarray:
     """Every ``stride``-th finite point of a tile, (n, 3) float64 world metres."""
     store = FurnaceStore.open(store_url)
-    offsets, origin = store.read_point_offsets(job.k, job.c0, job.c1)
+    offsets, origin = store.points.read_offsets(job.k, job.c0, job.c1)
     flat = offsets.reshape(-1, 3)
     flat = flat[np.isfinite(flat[:, 0])][::stride]
     return np.asarray(origin, dtype=np.float64) + flat.astype(np.float64)
@@ -96,7 +96,7 @@ def moments_tile(job: TileJob, store_url: str, transform: np.ndarray, axis: dict
     """The change-grid moments of a tile's points moved by ``transform`` and measured against
     the reference ``params`` in the frame of ``axis``."""
     store = FurnaceStore.open(store_url)
-    offsets, origin = store.read_point_offsets(job.k, job.c0, job.c1)
+    offsets, origin = store.points.read_offsets(job.k, job.c0, job.c1)
     flat = offsets.reshape(-1, 3)
     flat = flat[np.isfinite(flat[:, 0])]
     world = apply(transform, np.asarray(origin, dtype=np.float64) + flat.astype(np.float64))

@@ -26,8 +26,10 @@ import numpy as np
 from furnace_wall.pipeline.config import JobConfig
 from furnace_wall.pipeline.runner import Runner
 from furnace_wall.pipeline.stages.staging import Pieces, StagedSections, gather_rows
+from furnace_wall.storage.encoding import from_stored
 from furnace_wall.storage.errors import FurnaceError
-from furnace_wall.storage.store import FurnaceStore, SectionLayout, from_stored
+from furnace_wall.storage.sections_store import SectionLayout
+from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.axis import fit_axis
 from furnace_wall.tasks.circles import fit_circles
 from furnace_wall.tasks.frame import AxisFrame
@@ -82,7 +84,7 @@ def circles_task(group: PlaneGroup, store_url: str, lay: SectionLayout, params: 
     # the stored float32 offsets as they are (converting the groups' points to float64 world
     # metres and copying out x, y was a large part of the circle tasks' time); each plane is
     # fitted relative to its own mean point
-    offsets, origin = store.read_section_offsets(group.start, group.stop)
+    offsets, origin = store.sections.read_offsets(group.start, group.stop)
     return _fit_group(group, lay, offsets, origin, params, seed, stride)
 
 
@@ -91,7 +93,7 @@ def circles_task_staged(item: tuple[PlaneGroup, Pieces], store_url: str, lay: Se
                         stride: int) -> tuple[Any, np.ndarray]:
     """:func:`circles_task` on the group's rows gathered from the sections stage's staged
     tiles while that stage writes them (the same float32 offsets, so the same fits);
-    ``origin`` is the sections' (``FurnaceStore.section_origin``)."""
+    ``origin`` is the sections' (``store.sections.origin()``)."""
     group, pieces = item
     store = FurnaceStore.open(store_url)
     offsets = gather_rows(store, pieces, group.start, group.stop - group.start, origin)
@@ -132,7 +134,7 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
             staged: StagedSections | None = None) -> dict[str, Any]:
     """The stage; ``staged``: the sections stage's writes, not yet done (a fresh run), whose
     staged tiles the circle tasks read, started once the circle tasks are."""
-    lay = store.section_layout()
+    lay = store.sections.layout()
     if lay.n_points == 0:
         raise FurnaceError(f"{store.url}: the scans gave no section points (is the wall in "
                            "the scans, and the slice interval right?)")
@@ -148,7 +150,7 @@ def run_fit(cfg: JobConfig, store: FurnaceStore, runner: Runner,
     else:
         circles = runner.submit("circles", circles_task_staged,
                                 [(g, staged.pieces_of(g.start, g.stop)) for g in groups],
-                                store.url, lay, store.section_origin(), params, cfg.seed,
+                                store.url, lay, store.sections.origin(), params, cfg.seed,
                                 stride)
     try:
         if staged is not None:

@@ -52,6 +52,7 @@ from furnace_wall.pipeline.stages.ingest_e57 import (
 from furnace_wall.pipeline.stages.staging import TileJob, sections_origin, stage_tile
 from furnace_wall.storage import ptx
 from furnace_wall.storage.e57 import is_e57
+from furnace_wall.storage.encoding import registration_origin
 from furnace_wall.storage.errors import PTXFormatError
 from furnace_wall.storage.ptx import (
     FileProbe,
@@ -64,7 +65,7 @@ from furnace_wall.storage.ptx import (
     read_columns,
     read_columns_from,
 )
-from furnace_wall.storage.store import FurnaceStore, registration_origin
+from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.slicing import tile_block_range
 
 STAGE = "ingest"
@@ -160,7 +161,7 @@ def chunk_jobs(plan: ScanPlan, columns_header: ScanHeader,
 def create_point_arrays(store: FurnaceStore, plans: list[ScanPlan]) -> None:
     for p in plans:
         h = p.header
-        store.create_points(
+        store.points.create(
             p.k, columns=h.columns, rows=h.rows, chunk_columns=h.chunk_columns,
             has_rgb=h.n_values == 7, origin=registration_origin(h.matrix_array()),
             attrs={
@@ -218,7 +219,7 @@ def _store_chunk(plan: ScanPlan, chunk: int, lo: int, data: ScanChunk, store_url
     stored = data.offsets
     assert stored is not None
     store = FurnaceStore.open(store_url, mode="r+")
-    store.write_points(plan.k, c0, stored[own], data.intensity[own],
+    store.points.write(plan.k, c0, stored[own], data.intensity[own],
                        None if data.rgb is None else data.rgb[own])
     if slicing is not None:
         if origin is None:
@@ -230,7 +231,7 @@ def _store_chunk(plan: ScanPlan, chunk: int, lo: int, data: ScanChunk, store_url
     missing = int(np.isnan(stored[own][..., 0]).sum())
     n_own = (c1 - c0) * h.rows
     result = IngestResult(plan.k, chunk, n_own - missing, missing)
-    store.mark_task_done(STAGE, task_key(plan.k, chunk),
+    store.ledger.mark_done(STAGE, task_key(plan.k, chunk),
                          {"points": result.points, "missing": result.missing})
     return result
 
@@ -346,7 +347,7 @@ def _run_linked(cfg: JobConfig, store: FurnaceStore, runner: Runner, probes: lis
     for p in plans:
         _check_plan(p)
         create_point_arrays(store, [p])
-        store.mark_task_done(STAGE, f"arrays-s{p.k}", _arrays_info(p.header))
+        store.ledger.mark_done(STAGE, f"arrays-s{p.k}", _arrays_info(p.header))
     origin = sections_origin(store) if slicing is not None else None
     links, after = _links(plans, probes, origin)
     ingest = runner.submit("ingest", ingest_link, [], store.url, slicing)
@@ -405,7 +406,7 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
     that turns out to hold more (:class:`furnace_wall.storage.ptx.TextAfterScan` at its scan's end) sends
     the job back to the index pass, from scratch.
     """
-    done = store.done_tasks(STAGE)
+    done = store.ledger.done(STAGE)
     if runner.distributed and not done and \
             len(cfg.scans) >= LINKED_FILES_PER_WORKER * runner.n_workers:
         # read by the workers, as the index pass is: the driver may not see the scans' paths
@@ -416,8 +417,8 @@ def run_ingest(cfg: JobConfig, store: FurnaceStore, runner: Runner, *,
                 return linked
             # another scan (or text that is not one) after a file's first, or bad input: the
             # scans are numbered again, with the index, and every chunk read again
-            store.clear_ledger(STAGE)
-            store.remove_staging("sections")
+            store.ledger.clear(STAGE)
+            store.staging.remove("sections")
             done = {}
     return _run_indexed(cfg, store, runner, done, slicing)
 
@@ -452,7 +453,7 @@ def _run_indexed(cfg: JobConfig, store: FurnaceStore, runner: Runner, done: dict
                     fresh_arrays = done.get(marker) not in ({}, _arrays_info(h))
                     if fresh_arrays:
                         create_point_arrays(store, [p])
-                        store.mark_task_done(STAGE, marker, _arrays_info(h))
+                        store.ledger.mark_done(STAGE, marker, _arrays_info(h))
                     if slicing is not None and origin is None:
                         origin = sections_origin(store)  # read once here, not in every task
                     if isinstance(h, E57ScanHeader):

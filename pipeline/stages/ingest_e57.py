@@ -30,9 +30,10 @@ import numpy as np
 
 from furnace_wall.pipeline.stages.staging import TileJob, stage_tile
 from furnace_wall.storage.e57 import BLOCK_RECORDS, E57Scan, read_blocks, read_e57_scans
+from furnace_wall.storage.encoding import registration_origin
 from furnace_wall.storage.errors import E57FormatError
 from furnace_wall.storage.ptx import ScanHeader
-from furnace_wall.storage.store import FurnaceStore, registration_origin
+from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.angular_grid import (
     AngularGrid,
     NotAGrid,
@@ -248,7 +249,7 @@ class _Chunks:
         c0, c1 = self.h.chunk_columns_range(chunk)
         rgb: np.ndarray | None
         if chunk in self.written:  # pushed out before: read back and fill further
-            g = self.store.scan_group(self.k)
+            g = self.store.points.group(self.k)
             xyz = np.asarray(g["xyz"][c0:c1])
             inten = np.asarray(g["intensity"][c0:c1])
             rgb = np.asarray(g["rgb"][c0:c1]) if "rgb" in g else None
@@ -264,7 +265,7 @@ class _Chunks:
 
     def _write(self, chunk: int, arrays: tuple[np.ndarray, np.ndarray, np.ndarray | None]) -> None:
         xyz, inten, rgb = arrays
-        self.store.write_points(self.k, self.h.chunk_columns_range(chunk)[0], xyz, inten, rgb)
+        self.store.points.write(self.k, self.h.chunk_columns_range(chunk)[0], xyz, inten, rgb)
         self.written.add(chunk)
         self.points[chunk] = int((~np.isnan(xyz[..., 0])).sum())
 
@@ -347,14 +348,14 @@ def ingest_e57_scan(job: E57Job, store_url: str, slicing: object | None) -> list
                 raise ValueError(f"ingest task of scan {k} stages sections tiles without the "
                                  "sections' origin")
             lo, hi = tile_block_range(c0, c1, h.columns)
-            block_xyz, block_origin = store.read_point_offsets(k, lo, hi)
+            block_xyz, block_origin = store.points.read_offsets(k, lo, hi)
             stage_tile(store, TileJob(k, c, c0, c1, h.columns), block_xyz, lo,
                        slicing.interval_m, slicing.jump_factor,  # type: ignore[attr-defined]
                        job.sections_origin, block_origin)
         points = chunks.points.get(c, 0)
         results.append(IngestResult(k, c, points, (c1 - c0) * h.rows - points))
     for r in results:
-        store.mark_task_done(STAGE, f"s{k}-c{r.chunk}", {"points": r.points,
+        store.ledger.mark_done(STAGE, f"s{k}-c{r.chunk}", {"points": r.points,
                                                          "missing": r.missing})
     return results
 

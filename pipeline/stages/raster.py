@@ -161,7 +161,7 @@ def bin_tile(job: BinJob, store_url: str, references: dict[str, dict[str, Any]],
     """Stage one point tile by band: its points' pixels (read and taken to the map frame once)
     and each method's differences; returns the band counts."""
     store = FurnaceStore.open(store_url, mode="r+")
-    offsets, origin = store.read_point_offsets(job.k, job.c0, job.c1)
+    offsets, origin = store.points.read_offsets(job.k, job.c0, job.c1)
     theta, z, r = cylindrical_finite(AxisFrame.from_dict(axis), offsets, np.asarray(origin))
     del offsets
     order = band_order(theta, z, grid=plan.grid, band_cols=plan.band_cols)
@@ -172,9 +172,9 @@ def bin_tile(job: BinJob, store_url: str, references: dict[str, dict[str, Any]],
         arrays[_diff_name(method)], _kept = kept_differences(diff, order,
                                                              threshold_m=threshold_m)
         del diff
-    store.write_staged(job.key, arrays, order.counts)
+    store.staging.write(job.key, arrays, order.counts)
     out = {"counts": order.counts.tolist()}
-    store.mark_task_done(STAGE, job.mark, out)
+    store.ledger.mark_done(STAGE, job.mark, out)
     return out
 
 
@@ -191,7 +191,7 @@ def band_task(b: int, store_url: str, methods: list[str], plan: RasterPlan, keys
     stored = dict.fromkeys(methods, 0)
     names = ["pixel", *(_diff_name(m) for m in methods)]
     for key, start, n in zip(keys, starts, counts, strict=True):
-        pts = store.read_staged(key, names, start, start + n)
+        pts = store.staging.read(key, names, start, start + n)
         for m in methods:
             stored[m] += rasterize_pixels_min_abs(pts["pixel"], pts[_diff_name(m)], blocks[m])
             count_points(pts["pixel"], pts[_diff_name(m)], tallies[m])
@@ -200,8 +200,8 @@ def band_task(b: int, store_url: str, methods: list[str], plan: RasterPlan, keys
     for m in methods:
         staged[_diff_name(m)] = _strips_to_columns(blocks.pop(m), width)
         staged[_count_name(m)] = _strips_to_columns(tallies.pop(m), width)
-    store.write_staged(_band_key(b), staged, np.array([width], dtype=np.int64))
-    store.mark_task_done(STAGE, f"band-{b}", stored)
+    store.staging.write(_band_key(b), staged, np.array([width], dtype=np.int64))
+    store.ledger.mark_done(STAGE, f"band-{b}", stored)
     return stored
 
 
@@ -229,7 +229,7 @@ def _read_columns(store: FurnaceStore, plan: RasterPlan, cols: np.ndarray,
     for a, e in zip(np.r_[0, breaks], np.r_[breaks, cols.size], strict=True):
         bi = int(bands[a])
         lo = int(cols[a]) - bi * plan.band_cols
-        got = store.read_staged(_band_key(bi), names, lo, lo + int(e - a))
+        got = store.staging.read(_band_key(bi), names, lo, lo + int(e - a))
         for name in names:
             out[name].append(got[name].T)
     return {name: np.ascontiguousarray(np.concatenate(parts, axis=1))
@@ -258,7 +258,7 @@ def fill_task(b: int, store_url: str, methods: list[str], plan: RasterPlan) -> d
         for level in range(1, plan.band_levels + 1):
             block = downsample2(block)
             maps.write_block(store, m, level, 0, col0 >> level, block)
-    store.mark_task_done(STAGE, f"fill-{b}", observed)
+    store.ledger.mark_done(STAGE, f"fill-{b}", observed)
     return observed
 
 
@@ -305,7 +305,7 @@ class Tail:
     def __init__(self, pyramids: Pending, store: FurnaceStore) -> None:
         self.pyramids = pyramids
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="raster-cleanup")
-        self._cleanup: Future[None] = self._pool.submit(store.remove_staging, "raster")
+        self._cleanup: Future[None] = self._pool.submit(store.staging.remove, "raster")
 
     def wait(self) -> None:
         try:
@@ -324,7 +324,7 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
     """Level 0 and the band levels of every method's map; returns the stage's numbers and the
     still running tasks that finish the pyramids and quicklooks (level 0 is complete, so the
     regions stage can start beside them). The stage is complete when they are."""
-    done = store.done_tasks(STAGE)
+    done = store.ledger.done(STAGE)
     if done.get("maps", {}).get("pixel_layout") != PIXEL_LAYOUT:
         # not started, or by a version that staged its pixels otherwise: from the start
         done = {}
@@ -332,8 +332,8 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
     plan = plan_raster(cfg, store, runner.n_workers, band_chunks=recorded)
     axis = store.attrs["axis"]
     jobs = []
-    for k in range(store.scan_count()):
-        columns, _rows, chunk = store.scan_shape(k)
+    for k in range(store.points.count()):
+        columns, _rows, chunk = store.points.shape(k)
         jobs += [BinJob(k, t, c0, min(c0 + chunk, columns))
                  for t, c0 in enumerate(range(0, columns, chunk))]
     g = plan.grid
@@ -360,7 +360,7 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
                 maps.create_map(store, method, levels, chunk=plan.chunk,
                                 attrs={"threshold_m": cfg.raster.threshold_m,
                                        "grid": g.to_dict()})
-            store.mark_task_done(STAGE, "maps", {**g.to_dict(), "band_chunks": plan.band_chunks,
+            store.ledger.mark_done(STAGE, "maps", {**g.to_dict(), "band_chunks": plan.band_chunks,
                                                  "pixel_layout": PIXEL_LAYOUT})
         fresh = iter(bins.result())
     except BaseException:

@@ -45,8 +45,8 @@ STAGE = "sections"
 
 def plan_tiles(store: FurnaceStore) -> list[TileJob]:
     jobs = []
-    for k in range(store.scan_count()):
-        columns, _rows, chunk = store.scan_shape(k)
+    for k in range(store.points.count()):
+        columns, _rows, chunk = store.points.shape(k)
         for t, c0 in enumerate(range(0, columns, chunk)):
             jobs.append(TileJob(k, t, c0, min(c0 + chunk, columns), columns))
     return jobs
@@ -58,10 +58,10 @@ def slice_tile(job: TileJob, store_url: str, interval_m: float,
     did not slice)."""
     store = FurnaceStore.open(store_url, mode="r+")
     lo, hi = tile_block_range(job.c0, job.c1, job.columns)
-    block, block_origin = store.read_point_offsets(job.k, lo, hi)
+    block, block_origin = store.points.read_offsets(job.k, lo, hi)
     result = stage_tile(store, job, block, lo, interval_m, jump_factor, sections_origin(store),
                         block_origin)
-    store.mark_task_done(STAGE, _slice_key(job), _tile_info(result))
+    store.ledger.mark_done(STAGE, _slice_key(job), _tile_info(result))
     return result
 
 
@@ -81,12 +81,12 @@ def staged_tiles(store: FurnaceStore, jobs: list[TileJob],
     for j in jobs:
         info = done.get(_slice_key(j))
         if info is None:
-            meta = store.staged_meta(j.key)
+            meta = store.staging.meta(j.key)
             if meta is None:
                 continue
             info = {"k_min": int(meta["attrs"]["k_min"]), "counts": meta["counts"],
                     "grid_points": int(meta["attrs"]["grid_points"])}
-            store.mark_task_done(STAGE, _slice_key(j), info)
+            store.ledger.mark_done(STAGE, _slice_key(j), info)
         assert isinstance(info, dict)
         out[j.key] = TileResult(j.key, int(info["k_min"]),
                                 np.asarray(info["counts"], dtype=np.int64),
@@ -158,17 +158,17 @@ def write_output_chunk(item: tuple[int, Pieces], store_url: str, chunk_points: i
     start, pieces = item
     pieces = Pieces.of(pieces)
     store = FurnaceStore.open(store_url, mode="r+")
-    n_total = store.section_layout().n_points
+    n_total = store.sections.layout().n_points
     n = min(chunk_points, n_total - start)
-    xyz = gather_rows(store, pieces, start, n, store.section_origin())
+    xyz = gather_rows(store, pieces, start, n, store.sections.origin())
     plane = np.empty(n, dtype=np.int32)
     scan = np.empty(n, dtype=np.int16)
     for _k, _src, m, dst, p_plane, p_scan in pieces.table.tolist():
         a = dst - start
         plane[a:a + m] = p_plane
         scan[a:a + m] = p_scan
-    store.write_sections(start, xyz, plane, scan)
-    store.mark_task_done(STAGE, f"out-{start}", {"n": n})
+    store.sections.write(start, xyz, plane, scan)
+    store.ledger.mark_done(STAGE, f"out-{start}", {"n": n})
     return n
 
 
@@ -208,7 +208,7 @@ class Writes:
         self.start()
         assert self._pending is not None
         self._pending.wait()
-        self.store.remove_staging("sections")
+        self.store.staging.remove("sections")
 
     def cancel(self) -> None:
         if self._pending is not None:
@@ -226,7 +226,7 @@ def start_sections(cfg: JobConfig, store: FurnaceStore,
     """Slice what the ingest stage did not, lay out and create the CSR arrays; returns the
     stage's numbers and its output writes, not yet started (:class:`Writes`)."""
     jobs = plan_tiles(store)
-    done = store.done_tasks(STAGE)
+    done = store.ledger.done(STAGE)
     have = staged_tiles(store, jobs, done)
     todo = [j for j in jobs if j.key not in have]
     for r in runner.map("slice", slice_tile, todo, store.url, cfg.sections.interval_m,
@@ -236,13 +236,13 @@ def start_sections(cfg: JobConfig, store: FurnaceStore,
     k0, offsets, pieces = layout(results, jobs)
     n_points = int(offsets[-1])
     if "arrays" not in done:
-        store.create_sections(n_points, offsets, interval_m=cfg.sections.interval_m, k0=k0,
+        store.sections.create(n_points, offsets, interval_m=cfg.sections.interval_m, k0=k0,
                               chunk_points=cfg.sections.chunk_points, origin=sections_origin(store))
-        store.mark_task_done(STAGE, "arrays", {"n_points": n_points})
-    chunk = store.section_chunk_points()
+        store.ledger.mark_done(STAGE, "arrays", {"n_points": n_points})
+    chunk = store.sections.chunk_points()
     plan = split_pieces(pieces, chunk, n_points)
     check_disjoint("sections", [((a,), (min(a + chunk, n_points),)) for a, _ in plan],
-                   (store.section_array_chunk(),), (max(n_points, 1),))
+                   (store.sections.array_chunk(),), (max(n_points, 1),))
     outputs = [it for it in plan if f"out-{it[0]}" not in done]
     summary = SectionSummary(n_points, int(offsets.size - 1), k0,
                              int(sum(r.grid_points for r in results)))

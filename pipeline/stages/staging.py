@@ -13,8 +13,9 @@ from typing import Protocol, overload
 
 import numpy as np
 
+from furnace_wall.storage.encoding import POINT_DTYPE, from_stored, to_stored
 from furnace_wall.storage.errors import StoreError
-from furnace_wall.storage.store import POINT_DTYPE, FurnaceStore, from_stored, to_stored
+from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.slicing import slice_grid, sort_offsets_by_plane
 
 
@@ -52,7 +53,7 @@ def stage_tile(store: FurnaceStore, job: TileJob, block: np.ndarray, block_start
                      origin=block_origin)
     offsets, counts, k_min = sort_offsets_by_plane(sec, origin)
     grid_points = int((job.c1 - job.c0) * block.shape[1])
-    store.write_staged(job.key, {"xyz": offsets}, counts,
+    store.staging.write(job.key, {"xyz": offsets}, counts,
                        attrs={"k_min": int(k_min), "grid_points": grid_points,
                               "origin": [float(v) for v in origin]})
     return TileResult(job.key, int(k_min), counts, grid_points)
@@ -145,10 +146,10 @@ def gather_rows(store: FurnaceStore, pieces: Pieces | Sequence[Piece], start: in
         lo = int(mine[:, SRC].min())
         hi = int((mine[:, SRC] + mine[:, N]).max())
         key = pieces.keys[k]
-        meta = store.staged_meta(key)
+        meta = store.staging.meta(key)
         if meta is None:
             raise StoreError(f"{store.url}: no staged piece {key!r}")
-        rows = _staged_offsets(store.read_staged(key, ["xyz"], lo, hi, meta=meta)["xyz"],
+        rows = _staged_offsets(store.staging.read(key, ["xyz"], lo, hi, meta=meta)["xyz"],
                                meta["attrs"].get("origin"), origin)
         for _k, src, m, dst, _plane, _scan in mine.tolist():
             a = dst - start
@@ -171,7 +172,7 @@ def sections_origin(store: FurnaceStore) -> tuple[float, float, float]:
     scanner stands inside the furnace, where a float32 offset is within 2 um of every wall
     point), which every ingest task knows, as it stages its tile's points, before the later
     files are indexed."""
-    return store.point_origin(0)
+    return store.points.origin(0)
 
 
 class StagedSections(Protocol):

@@ -58,8 +58,8 @@ def _verdicts(store: FurnaceStore, truth_path: Path) -> dict[str, tuple[str, str
 
 
 def _points(store: FurnaceStore, k: int) -> np.ndarray:
-    columns = store.scan_shape(k)[0]
-    return store.read_xyz(k, 0, columns)
+    columns = store.points.shape(k)[0]
+    return store.points.read_xyz(k, 0, columns)
 
 
 def assert_within_float32(a: np.ndarray, b: np.ndarray, ulps: int = 0) -> None:
@@ -74,21 +74,21 @@ def assert_within_float32(a: np.ndarray, b: np.ndarray, ulps: int = 0) -> None:
 def test_structured_e57_gives_the_ptx_store(runs):
     (_, ptx_cfg), (e57_files, e57_cfg) = runs["ptx"], runs["e57"]
     a, b = FurnaceStore.open(ptx_cfg.store), FurnaceStore.open(e57_cfg.store)
-    assert a.scan_count() == b.scan_count() == 12
-    for k in range(a.scan_count()):
-        assert a.scan_shape(k) == b.scan_shape(k)
-        assert a.point_origin(k) == b.point_origin(k)
+    assert a.points.count() == b.points.count() == 12
+    for k in range(a.points.count()):
+        assert a.points.shape(k) == b.points.shape(k)
+        assert a.points.origin(k) == b.points.origin(k)
         # the pose read back as a quaternion makes the PTX matrix again to rounding
-        np.testing.assert_allclose(b.scan_group(k).attrs["matrix"], a.scan_group(k).attrs["matrix"],
+        np.testing.assert_allclose(b.points.group(k).attrs["matrix"], a.points.group(k).attrs["matrix"],
                                    rtol=0, atol=1e-12)
-        xa, oa = a.read_point_offsets(k, 0, a.scan_shape(k)[0])
-        xb, ob = b.read_point_offsets(k, 0, b.scan_shape(k)[0])
+        xa, oa = a.points.read_offsets(k, 0, a.points.shape(k)[0])
+        xb, ob = b.points.read_offsets(k, 0, b.points.shape(k)[0])
         assert_within_float32(xa, xb, ulps=1)
-        ia, ib = (np.asarray(s.scan_group(k)["intensity"][:]) for s in (a, b))
+        ia, ib = (np.asarray(s.points.group(k)["intensity"][:]) for s in (a, b))
         np.testing.assert_allclose(ib, ia, atol=1e-6)  # E57 keeps intensity as float32
-    la, lb = a.section_layout(), b.section_layout()
+    la, lb = a.sections.layout(), b.sections.layout()
     np.testing.assert_array_equal(la.offsets, lb.offsets)
-    pa, pb = a.read_sections(0, la.n_points), b.read_sections(0, lb.n_points)
+    pa, pb = a.sections.read(0, la.n_points), b.sections.read(0, lb.n_points)
     for u, v in zip(pa, pb, strict=True):
         if u.dtype.kind == "f":
             assert_within_float32(u, v, ulps=1)
@@ -107,10 +107,10 @@ def test_structured_e57_gives_the_ptx_store(runs):
 def test_unstructured_e57_is_gridded_to_the_same_maps_and_verdicts(runs):
     (_, ptx_cfg), (files, cfg) = runs["ptx"], runs["e57-unstructured"]
     a, b = FurnaceStore.open(ptx_cfg.store), FurnaceStore.open(cfg.store)
-    assert b.scan_count() == 12
+    assert b.points.count() == 12
     for k in range(12):
         # the grid is rebuilt from the directions: the structured scan's, up to where it starts
-        assert b.scan_shape(k)[1] <= a.scan_shape(k)[1]
+        assert b.points.shape(k)[1] <= a.points.shape(k)[1]
         pa, pb = _points(a, k), _points(b, k)
         assert np.isfinite(pb[..., 0]).sum() == np.isfinite(pa[..., 0]).sum()
     for m in METHODS:
@@ -143,11 +143,11 @@ def test_spherical_records_in_any_order_beside_ptx_give_the_same_points(runs, tm
     with Runner("sync") as runner:
         run_job(cfg, runner, until="sections")
     a, b = FurnaceStore.open(ptx_cfg.store), FurnaceStore.open(cfg.store)
-    assert b.scan_count() == 2
+    assert b.points.count() == 2
     for k in range(2):
-        assert a.scan_shape(k) == b.scan_shape(k)
-        xa, _ = a.read_point_offsets(k, 0, a.scan_shape(k)[0])
-        xb, _ = b.read_point_offsets(k, 0, b.scan_shape(k)[0])
+        assert a.points.shape(k) == b.points.shape(k)
+        xa, _ = a.points.read_offsets(k, 0, a.points.shape(k)[0])
+        xb, _ = b.points.read_offsets(k, 0, b.points.shape(k)[0])
         # spherical to cartesian in float64 moves a point by ~1e-15 m: at most one float32 step
         assert_within_float32(xa, xb, ulps=1 if k else 0)
 

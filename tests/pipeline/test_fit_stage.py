@@ -46,8 +46,8 @@ def references(store: FurnaceStore) -> dict[str, str]:
 
 def alone_on_the_sample(store: FurnaceStore, stride: int, params) -> dict[str, str]:
     """Each method fitted by itself, in this thread, to every ``stride``-th section point."""
-    lay = store.section_layout()
-    xyz, _plane, _scan = store.read_sections(0, lay.n_points)
+    lay = store.sections.layout()
+    xyz, _plane, _scan = store.sections.read(0, lay.n_points)
     theta, z, r = AxisFrame.from_dict(store.attrs["axis"]).to_cylindrical(xyz[::stride])
     segs = segments_from_dicts(store.attrs["segments"])
     return {m: json.dumps(surface_class(m).fit(theta, z, r, segs,
@@ -63,14 +63,14 @@ def test_threaded_fits_are_the_methods_fitted_alone(paper_job, tmp_path):
     threads = fit_only(paper_job, tmp_path, "threads")
     got = references(sync)
     assert got == references(threads)
-    assert sync.stages()["fit"]["fit_sample_points"] == sync.section_layout().n_points
+    assert sync.stages()["fit"]["fit_sample_points"] == sync.sections.layout().n_points
     assert got == alone_on_the_sample(sync, 1, surface_params(paper_job))
 
 
 def test_large_jobs_fit_a_strided_sample(paper_job, tmp_path, monkeypatch):
     """Past ``SAMPLE_POINTS`` the fits see every k-th section point by global index (the
     groups' strides line up across their borders), the same sample on any scheduler."""
-    n = fit_only(paper_job, tmp_path / "full", "sync").section_layout().n_points
+    n = fit_only(paper_job, tmp_path / "full", "sync").sections.layout().n_points
     cap = n // 3 + 17
     monkeypatch.setattr(fit_stage, "SAMPLE_POINTS", cap)
     stride = math.ceil(n / cap)

@@ -354,10 +354,10 @@ def test_a_job_on_a_mutated_ptx_ingests_or_fails_leaving_no_store(tmp_path_facto
         return
     assert expect[0] == "ok", expect
     store = FurnaceStore.open(cfg.store)
-    assert store.scan_count() == len(expect[1])
+    assert store.points.count() == len(expect[1])
     for k, want in enumerate(expect[1]):
-        n = store.scan_shape(k)[0]
-        np.testing.assert_array_equal(np.isnan(store.read_xyz(k, 0, n)), np.isnan(want["xyz"]))
+        n = store.points.shape(k)[0]
+        np.testing.assert_array_equal(np.isnan(store.points.read_xyz(k, 0, n)), np.isnan(want["xyz"]))
 
 
 # --------------------------------------------------------------------------- text inputs

@@ -27,8 +27,8 @@ def job(tmp_path_factory):
 
 def sections(url: str) -> tuple[np.ndarray, ...]:
     store = FurnaceStore.open(url)
-    lay = store.section_layout()
-    return (*store.read_sections(0, lay.n_points), lay.offsets)
+    lay = store.sections.layout()
+    return (*store.sections.read(0, lay.n_points), lay.offsets)
 
 
 def ingested_with_staged_tiles(cfg, runner) -> FurnaceStore:
@@ -41,7 +41,7 @@ def ingested_with_staged_tiles(cfg, runner) -> FurnaceStore:
     slicing = ingest_stage.Slicing(cfg.sections.interval_m, cfg.sections.jump_factor)
     _plans, results = ingest_stage.run_ingest(cfg, store, runner, slicing=slicing)
     store.mark_complete("ingest", {"points": sum(r.points for r in results)})
-    store.clear_ledger("ingest")
+    store.ledger.clear("ingest")
     return store
 
 
@@ -57,9 +57,9 @@ def test_sliced_while_ingesting_equals_sliced_from_the_store(job, tmp_path):
         run_job(fused, runner, until="sections")
         run_job(apart, runner, until="ingest")
         store = FurnaceStore.open(apart.store)
-        columns, _rows, chunk = store.scan_shape(0)
+        columns, _rows, chunk = store.points.shape(0)
         assert columns > 3 * chunk   # several tiles, so the halo matters
-        assert store.staged_meta("sections/s0-t0") is None  # nothing staged without slicing
+        assert store.staging.meta("sections/s0-t0") is None  # nothing staged without slicing
         summary = run_job(apart, runner, until="sections")
     assert summary.skipped == ["ingest"]
     assert_same_sections(fused.store, apart.store)
@@ -74,7 +74,7 @@ def test_a_lost_staged_tile_is_sliced_again(job, tmp_path):
     with Runner("sync") as runner:
         run_job(ref, runner, until="sections")
         store = ingested_with_staged_tiles(cfg, runner)
-        assert store.staged_meta("sections/s0-t2") is not None
+        assert store.staging.meta("sections/s0-t2") is not None
         shutil.rmtree(tmp_path / "lost.zarr" / "_staging" / "sections" / "s0-t2")
         summary = run_job(cfg, runner, until="sections")
     assert summary.skipped == ["ingest"]
@@ -85,7 +85,7 @@ def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
     """A piece staged as float64 world metres (the previous staging, left by an interrupted
     run) gives the same sections bit for bit; one staged from another origin is converted."""
     from furnace_wall.pipeline.stages.staging import _staged_offsets, sections_origin
-    from furnace_wall.storage.store import from_stored, to_stored
+    from furnace_wall.storage.encoding import from_stored, to_stored
 
     ref = dataclasses.replace(job, store=str(tmp_path / "ref.zarr"))
     cfg = dataclasses.replace(job, store=str(tmp_path / "old.zarr"))
@@ -93,11 +93,11 @@ def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
         run_job(ref, runner, until="sections")
         store = ingested_with_staged_tiles(cfg, runner)
         origin = sections_origin(store)
-        meta = store.staged_meta("sections/s0-t1")
-        off = store.read_staged("sections/s0-t1", ["xyz"], 0, int(np.sum(meta["counts"])))["xyz"]
+        meta = store.staging.meta("sections/s0-t1")
+        off = store.staging.read("sections/s0-t1", ["xyz"], 0, int(np.sum(meta["counts"])))["xyz"]
         assert off.dtype == np.float32 and meta["attrs"]["origin"] == list(origin)
         attrs = {k: v for k, v in meta["attrs"].items() if k != "origin"}
-        store.write_staged("sections/s0-t1", {"xyz": from_stored(off, origin)}, meta["counts"],
+        store.staging.write("sections/s0-t1", {"xyz": from_stored(off, origin)}, meta["counts"],
                            attrs=attrs)
         summary = run_job(cfg, runner, until="sections")
     assert summary.skipped == ["ingest"]

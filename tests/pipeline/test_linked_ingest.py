@@ -72,15 +72,15 @@ def paths(monkeypatch):
 
 def assert_same_store(a_url: str, b_url: str) -> None:
     a, b = FurnaceStore.open(a_url), FurnaceStore.open(b_url)
-    assert a.scan_count() == b.scan_count()
-    for k in range(a.scan_count()):
+    assert a.points.count() == b.points.count()
+    for k in range(a.points.count()):
         ga, gb = a.root[f"points/{k}"], b.root[f"points/{k}"]
         assert dict(ga.attrs) == dict(gb.attrs)
         for name in ("xyz", "intensity"):
             x, y = np.asarray(ga[name][:]), np.asarray(gb[name][:])
             assert x.shape == y.shape and x.tobytes() == y.tobytes(), (k, name)
-    la, lb = a.section_layout(), b.section_layout()
-    for x, y in zip(a.read_sections(0, la.n_points), b.read_sections(0, lb.n_points),
+    la, lb = a.sections.layout(), b.sections.layout()
+    for x, y in zip(a.sections.read(0, la.n_points), b.sections.read(0, lb.n_points),
                     strict=True):
         assert x.tobytes() == y.tobytes()
     assert la.offsets.tobytes() == lb.offsets.tobytes()
@@ -95,7 +95,7 @@ def test_files_read_without_an_index_give_the_indexed_store(furnace, cluster, pa
         run_job(indexed, runner, until="sections")
     assert paths == ["linked", "indexed"]
     store = FurnaceStore.open(linked.store)
-    chunks = [-(-store.scan_shape(k)[0] // store.scan_shape(k)[2]) for k in range(12)]
+    chunks = [-(-store.points.shape(k)[0] // store.points.shape(k)[2]) for k in range(12)]
     assert min(chunks) >= 3  # each file is read in several links
     # no index task: one task a chunk, then the sections stage's
     assert summary.stats["scans"] == 12

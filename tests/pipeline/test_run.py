@@ -46,7 +46,7 @@ def test_points_are_the_scans_in_world_coordinates(furnace_job):
     truth = json.loads(files.truth.read_text())
     store = FurnaceStore.open(cfg.store)
     frame = AxisFrame.from_dict(truth["axis"])
-    xyz = store.read_xyz(0, 0, store.scan_shape(0)[0]).reshape(-1, 3)
+    xyz = store.points.read_xyz(0, 0, store.points.shape(0)[0]).reshape(-1, 3)
     xyz = xyz[np.isfinite(xyz[:, 0])]
     _t, z, r = frame.to_cylindrical(xyz)
     # most returns of a scan are on the wall (inner structures and the floor are the rest)
@@ -57,18 +57,18 @@ def test_points_are_the_scans_in_world_coordinates(furnace_job):
 
 
 def test_points_are_stored_as_float32_offsets_within_2_um_of_the_text(furnace_job):
+    from furnace_wall.storage.encoding import registration_origin
     from furnace_wall.storage.ptx import index_ptx, read_scan
-    from furnace_wall.storage.store import registration_origin
 
     files, cfg, _ = furnace_job
     store = FurnaceStore.open(cfg.store)
     header = index_ptx(cfg.scans[0], 1)[0]
     parsed = read_scan(header).xyz
-    origin = store.point_origin(0)
+    origin = store.points.origin(0)
     assert origin == registration_origin(header.matrix_array())
-    raw = store.scan_group(0)["xyz"]
+    raw = store.points.group(0)["xyz"]
     assert raw.dtype == np.float32
-    back = store.read_xyz(0, 0, store.scan_shape(0)[0])
+    back = store.points.read_xyz(0, 0, store.points.shape(0)[0])
     assert back.dtype == np.float64 and back.shape == parsed.shape
     np.testing.assert_array_equal(np.isnan(back), np.isnan(parsed))
     ok = np.isfinite(parsed)
@@ -83,8 +83,8 @@ def test_points_are_stored_as_float32_offsets_within_2_um_of_the_text(furnace_jo
 def test_sections_are_csr_by_plane(furnace_job):
     _files, cfg, _ = furnace_job
     store = FurnaceStore.open(cfg.store)
-    lay = store.section_layout()
-    xyz, plane, scan = store.read_sections(0, lay.n_points)
+    lay = store.sections.layout()
+    xyz, plane, scan = store.sections.read(0, lay.n_points)
     assert lay.n_points > 10_000
     assert np.all(np.diff(plane) >= 0)
     for i in (0, lay.n_planes // 2, lay.n_planes - 1):

@@ -80,9 +80,9 @@ def test_an_empty_folder_is_accepted_and_kept_when_the_store_is_removed(tmp_path
     out = home / "empty-sub"
     before = tree_digest(tmp_path)
     store = FurnaceStore.create(str(out), attrs={})
-    store.create_points(0, columns=4, rows=3, chunk_columns=2, has_rgb=False,
+    store.points.create(0, columns=4, rows=3, chunk_columns=2, has_rgb=False,
                         origin=(0.0, 0.0, 0.0), attrs={})
-    store.mark_task_done("ingest", "s0-c0", {})
+    store.ledger.mark_done("ingest", "s0-c0", {})
     assert json.loads((out / MARKER).read_text())["created_folder"] is False
     remove_store(str(out))
     assert out.is_dir() and not any(out.iterdir())
@@ -93,9 +93,9 @@ def test_removal_and_force_delete_only_the_stores_own_entries(tmp_path):
     home = user_folder(tmp_path / "home")
     url = str(home / "s.zarr")
     store = FurnaceStore.create(url, attrs={"fingerprint": "a"})
-    store.create_points(0, columns=4, rows=3, chunk_columns=2, has_rgb=False,
+    store.points.create(0, columns=4, rows=3, chunk_columns=2, has_rgb=False,
                         origin=(0.0, 0.0, 0.0), attrs={})
-    store.write_staged("sections/t0", {"a": __import__("numpy").zeros(2)}, [2])
+    store.staging.write("sections/t0", {"a": __import__("numpy").zeros(2)}, [2])
     # the user's notes put inside the store are not the service's to delete
     (home / "s.zarr" / "notes.txt").write_text("mine")
     (home / "s.zarr" / ".mine").mkdir()
@@ -156,7 +156,7 @@ def test_an_object_store_follows_the_same_rules():
         assert fs.cat_file(f"/{bucket}/theirs/data.bin") == b"theirs"
         url = f"memory://{bucket}/s.zarr"
         store = FurnaceStore.create(url, attrs={})
-        store.create_points(0, columns=2, rows=2, chunk_columns=2, has_rgb=False,
+        store.points.create(0, columns=2, rows=2, chunk_columns=2, has_rgb=False,
                             origin=(0.0, 0.0, 0.0), attrs={})
         fs.pipe_file(f"/{bucket}/s.zarr/readme.txt", b"mine")
         assert out_kind(url) is OutKind.furnace

@@ -156,3 +156,24 @@ def test_points_of_only_missing_returns_are_written_by_a_reopened_store(tmp_path
         assert g[name].nchunks_initialized == 2, name
     np.testing.assert_array_equal(g["xyz"][3:6], pts)
     assert np.isnan(g["xyz"][0:3]).all()
+
+
+def test_the_ledger_keeps_what_each_finished_task_returned_until_its_stage_is_cleared(store):
+    fs, path = fsspec.core.url_to_fs(store.url)
+    assert store.ledger.done("ingest") == {}
+    store.ledger.mark_done("ingest", "s0-c0", {"points": 12, "missing": [1, 2]})
+    store.ledger.mark_done("ingest", "s0-c1", None)
+    store.ledger.mark_done("raster", "band-0", {"n": 3})
+    # a record cut by a kill before its move into place is not a finished task
+    with fs.open(path + "/_done/ingest/s1-c0.partial", "wb") as f:
+        f.write(b'{"points": ')
+    # what a fresh handle (a resumed job) reads back
+    again = FurnaceStore.open(store.url, mode="r+")
+    assert again.ledger.done("ingest") == {"s0-c0": {"points": 12, "missing": [1, 2]},
+                                           "s0-c1": None}
+    again.ledger.clear("ingest")
+    assert again.ledger.done("ingest") == {}
+    assert again.ledger.done("raster") == {"band-0": {"n": 3}}
+    again.ledger.clear("raster")
+    assert not fs.exists(path + "/_done")
+    assert FurnaceStore.open(store.url).attrs["job"] == {}

@@ -1,4 +1,5 @@
-"""Score a change store against the simulator's change truth (DESIGN.md section 7, epochs).
+"""Score a change store against the simulator's change truth (docs/change.md, quality against
+the truth).
 
 The change store's cells are in the baseline's *fitted* frame; the truth's walls are in the
 baseline's *true* frame. Each cell centre is put on the baseline's reference, taken to world

@@ -211,9 +211,9 @@ def run_job(
 
 
 def _stop_warm_up(warm: threading.Thread | None) -> None:
-    """On a job's failure: wait for the fit stage's warm-up to end (its code loads in ~1-2 s),
-    but not for long (on a fresh machine it compiles for a minute): the error is not held up,
-    and the thread, a daemon, only loads code."""
+    """On a job's failure: wait for the fit stage's warm-up to end (loading its code from
+    numba's cache is short), but not for long (on a fresh machine it compiles the kernels
+    first): the error is not held up, and the thread, a daemon, only loads code."""
     if warm is not None:
         warm.join(timeout=WARM_UP_WAIT_S)
 

@@ -2,7 +2,7 @@
 ``maps/<method>/labels/regions``) traced along the pixel edges (``furnace_wall.tasks.outlines``).
 
 The coordinates are the map's own, not geographic: ``[theta_rad, z_m]`` (x = radians round
-the axis, y = metres along it, the map frame of DESIGN.md section 4), with no CRS. A region
+the axis, y = metres along it, the map frame of docs/design.md, contracts), with no CRS. A region
 crossing theta = 0 is unrolled: its outline runs on past 2 pi (subtract 2 pi where a plot wants
 [0, 2 pi)). Each feature's properties are the region's row of the regions table.
 """

@@ -11,8 +11,8 @@ where the difference is filled or NaN) and the 1-D coordinates ``z``
 Every chunk of ``difference`` is written, all-NaN ones included, and the map's ``furnace_map``
 attribute says so (``every_chunk_written``): a chunk missing from a complete map is then lost
 data, which readers (the tile server, ``furnace_wall.storage.map_chunks``) report as an error
-instead of reading Zarr's fill value as "not observed". An all-NaN 512 x 512 chunk costs 4,336
-bytes (0.4 % of its raw MiB) and a file; none of the demo furnace's 50 map chunks is all NaN.
+instead of reading Zarr's fill value as "not observed". An all-NaN 512 x 512 chunk compresses
+to well under 1 % of its raw MiB, so it costs little more than a file, and a map has few.
 """
 
 from __future__ import annotations
@@ -166,8 +166,8 @@ def write_block(store: FurnaceStore, method: str, level: int, row0: int, col0: i
     """Write a chunk-aligned block of a level (whole chunks, or up to the map's edge), all-NaN
     chunks included (``EVERY_CHUNK_WRITTEN``)."""
     arr = difference_array(store, method, level).with_config(DENSE)
-    # no copy of a float32 block (a band's level 0 is 14-34 MB: its copy was a fifth of a band
-    # task)
+    # no copy of a float32 block (a band's level 0 is tens of MB, and its copy a large part of
+    # a band task: the map tasks in ``benchmarks/bench_profile.py``)
     arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = np.asarray(block,
                                                                              dtype=np.float32)
 

@@ -119,7 +119,8 @@ def _atan_octant(x):  # pragma: no cover - compiled
 @ngjit_inline
 def turn_angle(b, a):  # pragma: no cover - compiled
     """atan2(b, a) wrapped to [0, 2 pi), without branches so that a loop of it vectorises
-    (libm's atan2 is a call per point, ~4x the time here); within 1e-15 rad of libm's.
+    (libm's atan2 is a call per point, several times slower here: the raster tasks in
+    ``benchmarks/bench_profile.py``); within 1e-15 rad of libm's.
     atan2(+-0, +-0) = 0 (libm's is pi for a = -0); a non-finite input gives NaN."""
     ax = abs(a)
     ay = abs(b)

@@ -1,12 +1,13 @@
 """A label image of the regions: each pixel of a region's filled footprint holds its id.
 
 The regions stage finds the regions band by band and keeps only their numbers (area, depths,
-box, ...), never a whole-map label image (DESIGN.md section 2). A label image of a band is
-made again from the map afterwards: the band is labelled with ``furnace_wall.tasks.regions``'s
-rule (``label_band``) on a *window* reaching ``reach`` columns past it on each side, wide enough
-to hold every region that touches the band whole, and each component of the window is given
-the id of the region with the same kind, observed pixel count and pixel box. A component that
-touches the window's edge, or matches no region (one dropped as too small), is left 0.
+box, ...), never a whole-map label image (docs/design.md, data flow: no process holds the whole
+map). A label image of a band is made again from the map afterwards: the band is labelled with
+``furnace_wall.tasks.regions``'s rule (``label_band``) on a *window* reaching ``reach`` columns
+past it on each side, wide enough to hold every region that touches the band whole, and each
+component of the window is given the id of the region with the same kind, observed pixel count
+and pixel box. A component that touches the window's edge, or matches no region (one dropped as
+too small), is left 0.
 
 The footprint a label covers is the region's: its observed pixels past the depth, the
 unobserved pixels of its gaps and rim, and its holes (unobserved pixels it encloses, not next

@@ -95,8 +95,8 @@ class E57Job:
 
 def block_records(chunk_points: int) -> int:
     """Records an ingest task reads at a time: a quarter of a chunk (its buffers, ~50 bytes a
-    record, stay below the chunk's own arrays), at least 64 Ki (libE57 reads 64 Ki-record
-    blocks 10 % slower than 1 Mi ones, smaller ones slower still), at most
+    record, stay below the chunk's own arrays), at least 64 Ki (libE57 reads smaller blocks
+    more slowly: the decoding's share of an ingest task, ``benchmarks/bench_e57.py``), at most
     :data:`furnace_wall.storage.e57.BLOCK_RECORDS`."""
     return min(BLOCK_RECORDS, max(1 << 16, chunk_points // 4))
 

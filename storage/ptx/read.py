@@ -80,7 +80,8 @@ def read_columns(header: ScanHeader, c0: int, c1: int, start_byte: int,
 
     With ``origin``, the points also come as float32 offsets from it (``ScanChunk.offsets``,
     as the store keeps them) and ``xyz`` is what those offsets make again; without ``world``
-    (with ``origin`` only), as the offsets alone (``xyz`` None: 10 % less parse time).
+    (with ``origin`` only), as the offsets alone (``xyz`` None: less parse time, as the
+    ingest's throughput in ``benchmarks/bench_ingest.py`` shows).
     """
     if not 0 <= c0 < c1 <= header.columns:
         raise ValueError(f"columns [{c0}, {c1}) are not inside the {header.columns} columns of "

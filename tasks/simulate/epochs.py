@@ -215,7 +215,8 @@ def wall_dict(model: WallModel) -> dict[str, Any]:
 def _truth_parts(model: WallModel, shifted: WallModel, cache: dict[tuple[int, float], dict]
                  ) -> dict[str, Any]:
     """``shifted.truth_parts()``, each patch's areas and volumes computed once: a turn and a
-    shift of the map coordinates do not change them (they took seconds a patch)."""
+    shift of the map coordinates do not change them (they are the slow part of a patch's
+    truth)."""
     out = wall_dict(shifted)
     records = []
     for p, q in zip(model.patches, shifted.patches, strict=True):

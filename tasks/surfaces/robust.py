@@ -56,8 +56,9 @@ Beyond the paper. The reference radius is R(theta, z) = R0(z) + c(theta, z):
   Fitted in memory (:meth:`RobustFit.fit_in_memory`, the pipeline's way) on more than
   2 x ``COARSE_POINTS`` points, the coarse stage sees every k-th point, k = n // COARSE_POINTS:
   its grid has a quarter of the fine grid's control points, so as many points per control
-  point as the fine stage has (on the 20 M point furnace's 1.09 M point sample, k = 4: the
-  3 coarse passes cost a quarter, the fit 20 % less, and the reference moves by 0.01 mm RMS).
+  point as the fine stage has: the coarse passes cost a fraction of fine ones, and the
+  reference moves far less than the scans' noise (each method's time: ``benchmarks/bench_run.py
+  --each``).
 - **Points**: those with |e| <= ``outlier_m`` (0.3 m) about R0 in pass 0 and about the previous
   surface after (inner structures are dropped; the crests of a distortion larger than the gate
   come back in pass 1).

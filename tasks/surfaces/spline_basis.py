@@ -22,7 +22,8 @@ The surfaces' ``evaluate`` and ``difference`` (the raster's per-point cost) use 
 bicubic in power form, S = sum_pq A[p, q] t_u^p t_v^q (:func:`cell_coefficients`, 16 numbers a
 cell, computed once per surface): a point costs two Horner schemes (value and both derivatives)
 instead of the 4 + 4 basis functions and the 16 control points of :func:`evaluate_spline`,
-which gives the same values to rounding (1e-15 m); 30 % less time per point.
+which gives the same values to rounding (1e-15 m) in less time per point (the raster tasks in
+``benchmarks/bench_profile.py``).
 
 Normal equations without gathering points
 -----------------------------------------

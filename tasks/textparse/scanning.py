@@ -20,7 +20,8 @@ _NL8 = np.uint64(0x0A0A0A0A0A0A0A0A)
 
 @ngjit
 def _count_newlines(v):  # pragma: no cover - compiled
-    """How many LF bytes the slice ``v`` holds, eight bytes a step (SWAR, 2x the byte loop).
+    """How many LF bytes the slice ``v`` holds, eight bytes a step (SWAR, faster than a byte
+    loop: the index pass in ``benchmarks/bench_ingest.py``).
 
     For each 64-bit word x = w ^ 0x0A..0A, ``~(((x & 0x7F..) + 0x7F..) | x | 0x7F..)`` has the
     high bit of exactly the zero bytes set (no carries cross bytes); the bytes are then summed
@@ -163,7 +164,7 @@ def _record_line_starts(buf, start, end, done, step, total, base, out, n_out):  
                 pos = stop
                 continue
         # to the need-th newline (within one sub-block, or 64 lines), eight bytes a step (a
-        # byte loop here was ~40 % of the index pass's kernel time)
+        # byte loop here was a large part of the index pass's kernel time)
         pos, c = _after_nth_newline(buf, pos, end, target - done)
         done += c
         if done == target:

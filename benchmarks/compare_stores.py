@@ -29,9 +29,9 @@ import numpy as np
 import zarr
 
 #: root attributes that say when, where or by which software a store was written (or a random
-#: version tag), not what it holds
+#: version tag, or the ownership marker's random store id), not what it holds
 VOLATILE_ROOT_ATTRS = {"versions", "software", "created", "updated", "stages", "manifest",
-                       "timings", "runs", "job", "config", "content_version"}
+                       "timings", "runs", "job", "config", "content_version", "furnace_store"}
 
 
 def _walk(group: zarr.Group, path: str = "") -> Iterator[tuple[str, Any]]:

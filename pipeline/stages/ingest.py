@@ -232,7 +232,7 @@ def _store_chunk(plan: ScanPlan, chunk: int, lo: int, data: ScanChunk, store_url
     n_own = (c1 - c0) * h.rows
     result = IngestResult(plan.k, chunk, n_own - missing, missing)
     store.ledger.mark_done(STAGE, task_key(plan.k, chunk),
-                         {"points": result.points, "missing": result.missing})
+                           {"points": result.points, "missing": result.missing})
     return result
 
 

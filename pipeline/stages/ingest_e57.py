@@ -356,7 +356,7 @@ def ingest_e57_scan(job: E57Job, store_url: str, slicing: object | None) -> list
         results.append(IngestResult(k, c, points, (c1 - c0) * h.rows - points))
     for r in results:
         store.ledger.mark_done(STAGE, f"s{k}-c{r.chunk}", {"points": r.points,
-                                                         "missing": r.missing})
+                                                           "missing": r.missing})
     return results
 
 

@@ -360,8 +360,9 @@ def start_raster(cfg: JobConfig, store: FurnaceStore,
                 maps.create_map(store, method, levels, chunk=plan.chunk,
                                 attrs={"threshold_m": cfg.raster.threshold_m,
                                        "grid": g.to_dict()})
-            store.ledger.mark_done(STAGE, "maps", {**g.to_dict(), "band_chunks": plan.band_chunks,
-                                                 "pixel_layout": PIXEL_LAYOUT})
+            store.ledger.mark_done(STAGE, "maps", {**g.to_dict(),
+                                                   "band_chunks": plan.band_chunks,
+                                                   "pixel_layout": PIXEL_LAYOUT})
         fresh = iter(bins.result())
     except BaseException:
         bins.cancel()

@@ -54,8 +54,8 @@ def stage_tile(store: FurnaceStore, job: TileJob, block: np.ndarray, block_start
     offsets, counts, k_min = sort_offsets_by_plane(sec, origin)
     grid_points = int((job.c1 - job.c0) * block.shape[1])
     store.staging.write(job.key, {"xyz": offsets}, counts,
-                       attrs={"k_min": int(k_min), "grid_points": grid_points,
-                              "origin": [float(v) for v in origin]})
+                        attrs={"k_min": int(k_min), "grid_points": grid_points,
+                               "origin": [float(v) for v in origin]})
     return TileResult(job.key, int(k_min), counts, grid_points)
 
 

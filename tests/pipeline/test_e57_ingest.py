@@ -79,8 +79,8 @@ def test_structured_e57_gives_the_ptx_store(runs):
         assert a.points.shape(k) == b.points.shape(k)
         assert a.points.origin(k) == b.points.origin(k)
         # the pose read back as a quaternion makes the PTX matrix again to rounding
-        np.testing.assert_allclose(b.points.group(k).attrs["matrix"], a.points.group(k).attrs["matrix"],
-                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b.points.group(k).attrs["matrix"],
+                                   a.points.group(k).attrs["matrix"], rtol=0, atol=1e-12)
         xa, oa = a.points.read_offsets(k, 0, a.points.shape(k)[0])
         xb, ob = b.points.read_offsets(k, 0, b.points.shape(k)[0])
         assert_within_float32(xa, xb, ulps=1)

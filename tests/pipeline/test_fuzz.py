@@ -357,7 +357,8 @@ def test_a_job_on_a_mutated_ptx_ingests_or_fails_leaving_no_store(tmp_path_facto
     assert store.points.count() == len(expect[1])
     for k, want in enumerate(expect[1]):
         n = store.points.shape(k)[0]
-        np.testing.assert_array_equal(np.isnan(store.points.read_xyz(k, 0, n)), np.isnan(want["xyz"]))
+        np.testing.assert_array_equal(np.isnan(store.points.read_xyz(k, 0, n)),
+                                      np.isnan(want["xyz"]))
 
 
 # --------------------------------------------------------------------------- text inputs

@@ -98,7 +98,7 @@ def test_tiles_staged_by_an_older_run_are_read_as_offsets(job, tmp_path):
         assert off.dtype == np.float32 and meta["attrs"]["origin"] == list(origin)
         attrs = {k: v for k, v in meta["attrs"].items() if k != "origin"}
         store.staging.write("sections/s0-t1", {"xyz": from_stored(off, origin)}, meta["counts"],
-                           attrs=attrs)
+                            attrs=attrs)
         summary = run_job(cfg, runner, until="sections")
     assert summary.skipped == ["ingest"]
     assert_same_sections(ref.store, cfg.store)

@@ -34,7 +34,7 @@ def test_staged_arrays_read_back_by_row_ranges(store):
     xyz = rng.normal(size=(10, 3))
     pix = rng.integers(0, 1000, 10).astype(np.int32)
     store.staging.write("raster-x/s0-t1", {"xyz": xyz, "pixel": pix}, counts,
-                       attrs={"k_min": -4})
+                        attrs={"k_min": -4})
     meta = store.staging.meta("raster-x/s0-t1")
     assert meta["counts"] == [3, 0, 5, 2]
     assert meta["attrs"] == {"k_min": -4}
@@ -73,7 +73,7 @@ def test_staged_piece_without_meta_is_not_there(store):
     assert store.staging.meta("sections/s0-t0") is not None
     with pytest.raises(ValueError, match="counts say"):
         store.staging.write("sections/s0-t0", {"a": np.ones(1), "xyz": np.ones((3, 3))},
-                           np.array([1]))
+                            np.array([1]))
     assert store.staging.meta("sections/s0-t0") is None
 
 

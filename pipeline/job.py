@@ -211,9 +211,9 @@ def run_job(
 
 
 def _stop_warm_up(warm: threading.Thread | None) -> None:
-    """On a job's failure: wait for the fit stage's warm-up to end (its code loads in ~1-2 s),
-    but not for long (on a fresh machine it compiles for a minute): the error is not held up,
-    and the thread, a daemon, only loads code."""
+    """On a job's failure: wait for the fit stage's warm-up to end (loading its code from
+    numba's cache is short), but not for long (on a fresh machine it compiles the kernels
+    first): the error is not held up, and the thread, a daemon, only loads code."""
     if warm is not None:
         warm.join(timeout=WARM_UP_WAIT_S)
 
@@ -240,7 +240,7 @@ _DONE = _Done()
 
 def _complete(store: FurnaceStore, summary: JobSummary, stage: str, info: dict[str, Any]) -> None:
     store.mark_complete(stage, info)
-    store.clear_ledger(stage)
+    store.ledger.clear(stage)
     # the last write of the stage, so outside readers see what it finished
     consolidate(store.url)
     summary.stats.update(info)

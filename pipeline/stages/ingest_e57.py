@@ -30,9 +30,10 @@ import numpy as np
 
 from furnace_wall.pipeline.stages.staging import TileJob, stage_tile
 from furnace_wall.storage.e57 import BLOCK_RECORDS, E57Scan, read_blocks, read_e57_scans
+from furnace_wall.storage.encoding import registration_origin
 from furnace_wall.storage.errors import E57FormatError
 from furnace_wall.storage.ptx import ScanHeader
-from furnace_wall.storage.store import FurnaceStore, registration_origin
+from furnace_wall.storage.store import FurnaceStore
 from furnace_wall.tasks.angular_grid import (
     AngularGrid,
     NotAGrid,
@@ -94,8 +95,8 @@ class E57Job:
 
 def block_records(chunk_points: int) -> int:
     """Records an ingest task reads at a time: a quarter of a chunk (its buffers, ~50 bytes a
-    record, stay below the chunk's own arrays), at least 64 Ki (libE57 reads 64 Ki-record
-    blocks 10 % slower than 1 Mi ones, smaller ones slower still), at most
+    record, stay below the chunk's own arrays), at least 64 Ki (libE57 reads smaller blocks
+    more slowly: the decoding's share of an ingest task, ``benchmarks/bench_e57.py``), at most
     :data:`furnace_wall.storage.e57.BLOCK_RECORDS`."""
     return min(BLOCK_RECORDS, max(1 << 16, chunk_points // 4))
 
@@ -248,7 +249,7 @@ class _Chunks:
         c0, c1 = self.h.chunk_columns_range(chunk)
         rgb: np.ndarray | None
         if chunk in self.written:  # pushed out before: read back and fill further
-            g = self.store.scan_group(self.k)
+            g = self.store.points.group(self.k)
             xyz = np.asarray(g["xyz"][c0:c1])
             inten = np.asarray(g["intensity"][c0:c1])
             rgb = np.asarray(g["rgb"][c0:c1]) if "rgb" in g else None
@@ -264,7 +265,7 @@ class _Chunks:
 
     def _write(self, chunk: int, arrays: tuple[np.ndarray, np.ndarray, np.ndarray | None]) -> None:
         xyz, inten, rgb = arrays
-        self.store.write_points(self.k, self.h.chunk_columns_range(chunk)[0], xyz, inten, rgb)
+        self.store.points.write(self.k, self.h.chunk_columns_range(chunk)[0], xyz, inten, rgb)
         self.written.add(chunk)
         self.points[chunk] = int((~np.isnan(xyz[..., 0])).sum())
 
@@ -347,15 +348,15 @@ def ingest_e57_scan(job: E57Job, store_url: str, slicing: object | None) -> list
                 raise ValueError(f"ingest task of scan {k} stages sections tiles without the "
                                  "sections' origin")
             lo, hi = tile_block_range(c0, c1, h.columns)
-            block_xyz, block_origin = store.read_point_offsets(k, lo, hi)
+            block_xyz, block_origin = store.points.read_offsets(k, lo, hi)
             stage_tile(store, TileJob(k, c, c0, c1, h.columns), block_xyz, lo,
                        slicing.interval_m, slicing.jump_factor,  # type: ignore[attr-defined]
                        job.sections_origin, block_origin)
         points = chunks.points.get(c, 0)
         results.append(IngestResult(k, c, points, (c1 - c0) * h.rows - points))
     for r in results:
-        store.mark_task_done(STAGE, f"s{k}-c{r.chunk}", {"points": r.points,
-                                                         "missing": r.missing})
+        store.ledger.mark_done(STAGE, f"s{k}-c{r.chunk}", {"points": r.points,
+                                                           "missing": r.missing})
     return results
 
 

@@ -11,8 +11,8 @@ where the difference is filled or NaN) and the 1-D coordinates ``z``
 Every chunk of ``difference`` is written, all-NaN ones included, and the map's ``furnace_map``
 attribute says so (``every_chunk_written``): a chunk missing from a complete map is then lost
 data, which readers (the tile server, ``furnace_wall.storage.map_chunks``) report as an error
-instead of reading Zarr's fill value as "not observed". An all-NaN 512 x 512 chunk costs 4,336
-bytes (0.4 % of its raw MiB) and a file; none of the demo furnace's 50 map chunks is all NaN.
+instead of reading Zarr's fill value as "not observed". An all-NaN 512 x 512 chunk compresses
+to well under 1 % of its raw MiB, so it costs little more than a file, and a map has few.
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle
 
+from furnace_wall.storage.encoding import DENSE
 from furnace_wall.storage.errors import StoreError
-from furnace_wall.storage.store import DENSE, FurnaceStore
+from furnace_wall.storage.store import FurnaceStore
 
 MAP_CHUNK = 512
 TILE = 256
@@ -35,9 +36,9 @@ COUNT_ARRAY = "point_count"
 
 #: the maps' codec: lz4 on the float32 bytes as they are. A map is about half NaN (pixels no
 #: point fell in), whose runs lz4 finds as repeats of 4 bytes; the byte shuffle of the other bulk
-#: arrays (``furnace_wall.storage.store.BULK_CODECS``) splits each NaN into 4 bytes of 4 planes and the noisy
-#: low bytes of the differences in between break the runs: smaller chunks, decoded faster
-#: (the tile server's reads: ``benchmarks/bench_tiles.py``)
+#: arrays (``furnace_wall.storage.encoding.BULK_CODECS``) splits each NaN into 4 bytes of 4
+#: planes and the noisy low bytes of the differences in between break the runs: smaller chunks,
+#: decoded faster (the tile server's reads: ``benchmarks/bench_tiles.py``)
 MAP_CODECS = (BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.noshuffle),)
 
 #: ``furnace_map`` attribute of a map whose writer stores every chunk (see the module docstring)
@@ -165,8 +166,8 @@ def write_block(store: FurnaceStore, method: str, level: int, row0: int, col0: i
     """Write a chunk-aligned block of a level (whole chunks, or up to the map's edge), all-NaN
     chunks included (``EVERY_CHUNK_WRITTEN``)."""
     arr = difference_array(store, method, level).with_config(DENSE)
-    # no copy of a float32 block (a band's level 0 is 14-34 MB: its copy was a fifth of a band
-    # task)
+    # no copy of a float32 block (a band's level 0 is tens of MB, and its copy a large part of
+    # a band task: the map tasks in ``benchmarks/bench_profile.py``)
     arr[row0:row0 + block.shape[0], col0:col0 + block.shape[1]] = np.asarray(block,
                                                                              dtype=np.float32)
 

@@ -6,8 +6,12 @@
 # Slow (one test run per mutant) and not part of CI's run. cosmic-ray edits the module it
 # mutates on disk, so each session runs in a scratch copy of the repository; the numba kernels
 # run as Python (NUMBA_DISABLE_JIT=1). Reports (cr-report, and the score from cr-rate) go to
-# $MUTATION_OUT (default: a temporary folder, printed at the end). docs/mutation.md holds the
-# scores and the surviving mutants.
+# $MUTATION_OUT (default: a temporary folder, printed at the end): per session the cosmic-ray
+# database, cr-report's report and NAME.score.txt (benchmarks/mutation/score.py: killed,
+# survived, skipped, the score and one line per surviving mutant). Mutants inside type
+# annotations (never evaluated: from __future__ import annotations) are skipped, not run
+# (benchmarks/mutation/skip_annotations.py). docs/mutation.md holds the scores and the
+# surviving mutants.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 out=${MUTATION_OUT:-$(mktemp -d -t furnace-mutation-XXXXXX)}
@@ -30,9 +34,11 @@ for name in "${names[@]}"; do
     db="$out/$name.sqlite"
     rm -f "$db"
     nice -n 19 cosmic-ray init "$cfg" "$db"
+    python "$root/benchmarks/mutation/skip_annotations.py" "$db"
     nice -n 19 cosmic-ray baseline "$cfg"
     nice -n 19 cosmic-ray exec "$cfg" "$db"
     cr-report "$db" --show-pending > "$out/$name.txt" || true
-    echo "$name: $(cr-rate "$db" || true) % of mutants survived; report: $out/$name.txt"
+    python "$root/benchmarks/mutation/score.py" "$db" > "$out/$name.score.txt"
+    echo "$name: $(head -1 "$out/$name.score.txt"); report: $out/$name.txt"
 done
 echo "reports in $out"

@@ -2,6 +2,9 @@
 # Mutation testing of small modules of tasks/ with cosmic-ray (pip install -e '.[mutation]').
 #
 #   benchmarks/mutation.sh [NAME ...]      NAME: a config in benchmarks/mutation/ (default: all)
+#   MUTATION_RETRY=1 MUTATION_OUT=DIR benchmarks/mutation.sh NAME
+#       runs only the surviving mutants of the session in DIR again (after tests were added;
+#       the module must be unchanged since the session began)
 #
 # Slow (one test run per mutant) and not part of CI's run. cosmic-ray edits the module it
 # mutates on disk, so each session runs in a scratch copy of the repository; the numba kernels
@@ -32,9 +35,14 @@ cd "$work"
 for name in "${names[@]}"; do
     cfg="$root/benchmarks/mutation/$name.toml"
     db="$out/$name.sqlite"
-    rm -f "$db"
-    nice -n 19 cosmic-ray init "$cfg" "$db"
-    python "$root/benchmarks/mutation/skip_annotations.py" "$db"
+    if [ -n "${MUTATION_RETRY:-}" ]; then
+        MODULE_ROOT="$root" python "$root/benchmarks/mutation/retry_survivors.py" "$db"
+        python "$root/benchmarks/mutation/skip_annotations.py" "$db"
+    else
+        rm -f "$db"
+        nice -n 19 cosmic-ray init "$cfg" "$db"
+        python "$root/benchmarks/mutation/skip_annotations.py" "$db"
+    fi
     nice -n 19 cosmic-ray baseline "$cfg"
     nice -n 19 cosmic-ray exec "$cfg" "$db"
     cr-report "$db" --show-pending > "$out/$name.txt" || true

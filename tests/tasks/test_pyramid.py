@@ -114,6 +114,19 @@ def test_chunkwise_level_equals_whole_level():
         source_slices((4, 0), (ch, cw), level0.shape)
 
 
+@pytest.mark.parametrize("chunk", [(4, 0), (0, 4), (0, 7), (3, 5), (-1, 0), (0, -1), (9, 9)])
+def test_a_chunk_outside_the_level_is_refused(chunk):
+    """Of a 53 x 71 level in chunks of 8 x 11 (level 1: 27 x 36, 4 x 4 chunks), only chunks
+    (0..3, 0..3) exist: every other one, along either axis, is an IndexError naming it."""
+    with pytest.raises(IndexError, match=rf"chunk \({chunk[0]}, {chunk[1]}\) is outside the level "
+                       r"made from \(53, 71\)"):
+        source_slices(chunk, (8, 11), (53, 71))
+    assert source_slices((3, 3), (8, 11), (53, 71)) == (slice(48, 53), slice(66, 71))
+    for bad in ((0, 11), (8, 0), (-8, 11)):
+        with pytest.raises(ValueError, match="chunk_shape must be positive"):
+            source_slices((0, 0), bad, (53, 71))
+
+
 @pytest.mark.parametrize(
     ("shape", "expect"),
     [

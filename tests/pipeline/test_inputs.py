@@ -139,11 +139,33 @@ def test_only_scans_of_one_size_are_read(tmp_path, monkeypatch):
     a = write(tmp_path / "a.ptx", b"a" * 10)
     b = write(tmp_path / "b.ptx", b"b" * 11)
     c = write(tmp_path / "c.ptx", b"c" * 11)
+    empty = write(tmp_path / "e.ptx", b"")
+    one = write(tmp_path / "o.ptx", b"o")
     read = []
     real = inputs._scan_identity
     monkeypatch.setattr(inputs, "_scan_identity", lambda url: read.append(url) or real(url))
-    check_scans([a, b, c])
+    check_scans([a, b, empty, c, one])
     assert read == [b, c]
+
+
+MIB = 1 << 20
+
+
+@pytest.mark.parametrize(("at", "copy"), [(MIB - 1, False), (MIB, True), (2 * MIB - 1, True),
+                                          (2 * MIB, False), (3 * MIB - 1, False)])
+def test_the_probes_are_the_first_and_the_last_mib(tmp_path, at, copy):
+    """Of two 3 MiB scans differing in one byte: told apart when it is in the first or the last
+    MiB, taken for copies when it is in the middle one."""
+    assert PROBE_BYTES == MIB
+    data = bytearray(3 * MIB)
+    a = write(tmp_path / "a.ptx", bytes(data))
+    data[at] = 1
+    b = write(tmp_path / "b.ptx", bytes(data))
+    if copy:
+        with pytest.raises(JobError, match="holds the same bytes as"):
+            check_scans([a, b])
+    else:
+        check_scans([a, b])
 
 
 def test_a_scan_that_cannot_be_read_for_its_bytes_is_named(tmp_path, monkeypatch):

@@ -57,6 +57,14 @@ def test_a_url_is_its_protocol_and_its_normal_path(url, want):
     assert normalise_location(url) == want
 
 
+def test_a_protocol_of_several_names_is_spelt_by_its_first():
+    """s3:// and s3a:// are one object store (s3fs takes both): one spelling, the first name,
+    so a batch whose furnaces write s3a://b/x and s3://b/x/ sees one store. No request is made."""
+    pytest.importorskip("s3fs")
+    assert normalise_location("s3://b/x/") == "s3://b/x"
+    assert normalise_location("s3a://b/x") == "s3://b/x"
+
+
 # ------------------------------------------------------------------ scans
 
 

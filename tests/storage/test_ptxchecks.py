@@ -101,13 +101,14 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("block", [3, 17, 40, 1 << 20])
+@pytest.mark.parametrize("block", [3, 17, 40, 1 << 20, None])
 @pytest.mark.parametrize("case", CASES)
 def test_a_blank_line_among_the_points_is_reported_where_it_is(tmp_path, monkeypatch, case,
                                                                block):
-    """In blocks of a few bytes (lines cut across blocks) as in one block, the first blank line
-    is named, not the damage it makes further on."""
-    monkeypatch.setattr(ptxchecks, "_BLOCK", block)
+    """In blocks of a few bytes (lines cut across blocks) as in one block (and in the module's
+    own blocks: None), the first blank line is named, not the damage it makes further on."""
+    if block is not None:
+        monkeypatch.setattr(ptxchecks, "_BLOCK", block)
     text, line = CASES[case]
     assert text.splitlines()[line - 1].strip() == ""
     err = index_error(tmp_path, text)

@@ -147,3 +147,16 @@ def test_pyramid_shapes_halve_until_one_tile(h, w, tile):
     for (a, b), (c, d) in zip(shapes, shapes[1:], strict=False):
         assert (c, d) == (math.ceil(a / 2), math.ceil(b / 2))
         assert max(a, b) > tile  # no level is made past the first that fits in a tile
+
+
+@pytest.mark.parametrize(("shape", "tile"), [((0, 5), 256), ((5, 0), 256), ((-1, 3), 256),
+                                             ((0, 0), 256), ((5, 5), 0), ((5, 5), -2)])
+def test_an_empty_map_or_tile_is_refused(shape, tile):
+    with pytest.raises(ValueError, match="must be positive"):
+        pyramid_shapes(shape, tile)
+
+
+def test_one_pixel_chunks_and_tiles_are_sizes_like_any_other():
+    assert source_slices((2, 3), (1, 1), (5, 7)) == (slice(4, 5), slice(6, 7))  # the last row
+    assert source_slices((0, 1), (3, 1), (5, 3)) == (slice(0, 5), slice(2, 3))
+    assert pyramid_shapes((5, 3), 1) == [(5, 3), (3, 2), (2, 1), (1, 1)]

@@ -160,3 +160,15 @@ def test_one_pixel_chunks_and_tiles_are_sizes_like_any_other():
     assert source_slices((2, 3), (1, 1), (5, 7)) == (slice(4, 5), slice(6, 7))  # the last row
     assert source_slices((0, 1), (3, 1), (5, 3)) == (slice(0, 5), slice(2, 3))
     assert pyramid_shapes((5, 3), 1) == [(5, 3), (3, 2), (2, 1), (1, 1)]
+
+
+@pytest.mark.parametrize(("chunk", "source", "last"), [
+    ((3, 0), (48, 71), (2, 0)),   # rows: 2 * 3 * 8 = 48, the level's height
+    ((0, 3), (53, 66), (0, 2)),   # columns: 2 * 3 * 11 = 66, its width
+])
+def test_the_chunk_that_starts_at_the_levels_end_is_outside(chunk, source, last):
+    with pytest.raises(IndexError, match="is outside the level"):
+        source_slices(chunk, (8, 11), source)
+    rows, cols = source_slices(last, (8, 11), source)
+    assert (rows.stop, cols.stop) == (min(rows.start + 16, source[0]), min(cols.start + 22, source[1]))
+    assert rows.stop <= source[0] and cols.stop <= source[1]

@@ -155,3 +155,35 @@ def test_first_blank_reads_only_its_range(tmp_path, monkeypatch):
     assert ptxchecks._first_blank(p, 0, None, 1, True) == 3       # "c" follows it
     assert ptxchecks._first_blank(p, 5, None, 4, True) is None    # nothing but blanks follows
     assert ptxchecks._first_blank(p, 0, 2, 1, False) is None
+
+
+def test_first_blank_stops_reading_at_the_blank_line(tmp_path, monkeypatch):
+    """The search reads blocks of whole lines and stops at the first blank one: a blank line
+    near the start of a large range is found after a few blocks, not after reading it all."""
+    import fsspec
+
+    monkeypatch.setattr(ptxchecks, "_BLOCK", 8)
+    path = tmp_path / "f.txt"
+    path.write_bytes(b"1 2\n\n" + b"3 4 5 6\n" * 10000)
+    fs = fsspec.filesystem("file")
+    got = []
+    real_open = type(fs).open
+
+    def counting_open(self, p, mode="rb", **kw):
+        f = real_open(self, p, mode, **kw)
+        read = f.read
+
+        def counted(n=-1):
+            b = read(n)
+            got.append(len(b))
+            return b
+
+        f.read = counted
+        return f
+
+    monkeypatch.setattr(type(fs), "open", counting_open)
+    assert ptxchecks._first_blank(str(path), 0, None, 1, False) == 2
+    assert sum(got) <= 3 * 8
+    got.clear()
+    assert ptxchecks._first_blank(str(path), 0, None, 1, True) == 2  # text follows at once
+    assert sum(got) <= 3 * 8

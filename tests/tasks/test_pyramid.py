@@ -172,3 +172,24 @@ def test_the_chunk_that_starts_at_the_levels_end_is_outside(chunk, source, last)
     rows, cols = source_slices(last, (8, 11), source)
     assert (rows.stop, cols.stop) == (min(rows.start + 16, source[0]), min(cols.start + 22, source[1]))
     assert rows.stop <= source[0] and cols.stop <= source[1]
+
+
+def test_a_tall_odd_map_has_its_last_row_of_cells():
+    """An odd height of more than 512 rows (the last row of cells past index 256)."""
+    rng = np.random.default_rng(11)
+    a = random_map(rng, (517, 5), dtype=np.float64)
+    np.testing.assert_array_equal(downsample2(a), naive_downsample2(a))
+
+
+@pytest.mark.parametrize("shape", [(4,), (2, 2, 2), ()])
+def test_a_block_that_is_not_2d_is_refused(shape):
+    with pytest.raises(ValueError, match="block must be 2-D"):
+        downsample2(np.zeros(shape))
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.int64, np.bool_, np.float16, np.longdouble])
+def test_other_dtypes_are_averaged_in_float64(dtype):
+    a = (np.arange(12).reshape(3, 4) % 3).astype(dtype)
+    got = downsample2(a)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got, naive_downsample2(a.astype(np.float64)))

@@ -11,6 +11,7 @@ mutants as killed; this does not.
 from __future__ import annotations
 
 import json
+import signal
 import sys
 
 from cosmic_ray.work_db import WorkDB, use_db
@@ -51,6 +52,7 @@ def score(session: str) -> dict:
 
 
 def main(argv: list[str]) -> int:
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # | head: stop quietly
     got = score(argv[0])
     if "--json" in argv:
         print(json.dumps(got, indent=1))

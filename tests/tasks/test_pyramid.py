@@ -114,6 +114,19 @@ def test_chunkwise_level_equals_whole_level():
         source_slices((4, 0), (ch, cw), level0.shape)
 
 
+@pytest.mark.parametrize("chunk", [(4, 0), (0, 4), (0, 7), (3, 5), (-1, 0), (0, -1), (9, 9)])
+def test_a_chunk_outside_the_level_is_refused(chunk):
+    """Of a 53 x 71 level in chunks of 8 x 11 (level 1: 27 x 36, 4 x 4 chunks), only chunks
+    (0..3, 0..3) exist: every other one, along either axis, is an IndexError naming it."""
+    with pytest.raises(IndexError, match=rf"chunk \({chunk[0]}, {chunk[1]}\) is outside the level "
+                       r"made from \(53, 71\)"):
+        source_slices(chunk, (8, 11), (53, 71))
+    assert source_slices((3, 3), (8, 11), (53, 71)) == (slice(48, 53), slice(66, 71))
+    for bad in ((0, 11), (8, 0), (-8, 11)):
+        with pytest.raises(ValueError, match="chunk_shape must be positive"):
+            source_slices((0, 0), bad, (53, 71))
+
+
 @pytest.mark.parametrize(
     ("shape", "expect"),
     [
@@ -134,3 +147,49 @@ def test_pyramid_shapes_halve_until_one_tile(h, w, tile):
     for (a, b), (c, d) in zip(shapes, shapes[1:], strict=False):
         assert (c, d) == (math.ceil(a / 2), math.ceil(b / 2))
         assert max(a, b) > tile  # no level is made past the first that fits in a tile
+
+
+@pytest.mark.parametrize(("shape", "tile"), [((0, 5), 256), ((5, 0), 256), ((-1, 3), 256),
+                                             ((0, 0), 256), ((5, 5), 0), ((5, 5), -2)])
+def test_an_empty_map_or_tile_is_refused(shape, tile):
+    with pytest.raises(ValueError, match="must be positive"):
+        pyramid_shapes(shape, tile)
+
+
+def test_one_pixel_chunks_and_tiles_are_sizes_like_any_other():
+    assert source_slices((2, 3), (1, 1), (5, 7)) == (slice(4, 5), slice(6, 7))  # the last row
+    assert source_slices((0, 1), (3, 1), (5, 3)) == (slice(0, 5), slice(2, 3))
+    assert pyramid_shapes((5, 3), 1) == [(5, 3), (3, 2), (2, 1), (1, 1)]
+
+
+@pytest.mark.parametrize(("chunk", "source", "last"), [
+    ((3, 0), (48, 71), (2, 0)),   # rows: 2 * 3 * 8 = 48, the level's height
+    ((0, 3), (53, 66), (0, 2)),   # columns: 2 * 3 * 11 = 66, its width
+])
+def test_the_chunk_that_starts_at_the_levels_end_is_outside(chunk, source, last):
+    with pytest.raises(IndexError, match="is outside the level"):
+        source_slices(chunk, (8, 11), source)
+    rows, cols = source_slices(last, (8, 11), source)
+    assert (rows.stop, cols.stop) == (min(rows.start + 16, source[0]), min(cols.start + 22, source[1]))
+    assert rows.stop <= source[0] and cols.stop <= source[1]
+
+
+def test_a_tall_odd_map_has_its_last_row_of_cells():
+    """An odd height of more than 512 rows (the last row of cells past index 256)."""
+    rng = np.random.default_rng(11)
+    a = random_map(rng, (517, 5), dtype=np.float64)
+    np.testing.assert_array_equal(downsample2(a), naive_downsample2(a))
+
+
+@pytest.mark.parametrize("shape", [(4,), (2, 2, 2), ()])
+def test_a_block_that_is_not_2d_is_refused(shape):
+    with pytest.raises(ValueError, match="block must be 2-D"):
+        downsample2(np.zeros(shape))
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.int64, np.bool_, np.float16, np.longdouble])
+def test_other_dtypes_are_averaged_in_float64(dtype):
+    a = (np.arange(12).reshape(3, 4) % 3).astype(dtype)
+    got = downsample2(a)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got, naive_downsample2(a.astype(np.float64)))

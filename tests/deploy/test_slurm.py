@@ -162,11 +162,13 @@ def test_a_worker_job_cancelled_mid_batch(slurm, slurm_env, furnaces, local_maps
 @cluster_test
 def test_workers_retire_before_their_walltime_mid_batch(slurm, slurm_env, furnaces, local_maps, tmp_path):
     # a one-minute wall time, workers retiring 15 s +- 2 s after they start, so that workers
-    # leave mid-batch: the furnaces one at a time, each twice (six stores), keep the batch longer
-    # than a worker's life on a fast machine. A worker's life must stay well above its longest
-    # task (a task on a retiring worker starts again elsewhere): 8 s on a loaded machine never
-    # got past a fit, and at 12 s the workers spent most of their lives starting.
-    batch = [*furnaces, *(dataclasses.replace(f, name=f"{f.name}-again") for f in furnaces)]
+    # leave mid-batch: the furnaces one at a time, each five times (15 stores), keep the batch
+    # longer than a worker's life on an idle machine (nine stores took 13.5 s there). A worker's
+    # life must stay well above its longest task (a task on a retiring worker starts again
+    # elsewhere): 8 s on a loaded machine never got past a fit, and at 12 s the workers spent
+    # most of their lives starting.
+    batch = [*furnaces, *(dataclasses.replace(f, name=f"{f.name}-{k}") for k in range(2, 6)
+                          for f in furnaces)]
     manifest = write_manifest(tmp_path, batch, concurrency=1)
     # Dask waits 15 s before it gives up a gone worker and adapt replaces its job; a test of a
     # one-minute wall time waits 3 s (workers that retire are not coming back)

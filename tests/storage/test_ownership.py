@@ -257,7 +257,7 @@ def test_the_marker_is_removed_last(tmp_path, monkeypatch):
 
     url = str(tmp_path / "s.zarr")
     store = FurnaceStore.create(url, attrs={})
-    store.create_points(0, columns=2, rows=2, chunk_columns=2, has_rgb=False,
+    store.points.create(0, columns=2, rows=2, chunk_columns=2, has_rgb=False,
                         origin=(0.0, 0.0, 0.0), attrs={})
     real_ls, real_rm, removed = LocalFileSystem.ls, LocalFileSystem.rm, []
     monkeypatch.setattr(LocalFileSystem, "ls",

@@ -185,11 +185,24 @@ def test_a_performance_report_without_bokeh_is_a_clear_error(monkeypatch, tmp_pa
 def test_the_command_lines_driver_keeps_freed_memory_too():
     """The command line gives its own process the workers' malloc settings: on the local
     schedulers every task runs there, and on a cluster the driver's own arrays (the fits' sample
-    in the map frame) were fresh pages each time."""
-    from furnace_wall.pipeline.tuning import keep_freed_memory
+    in the map frame) were fresh pages each time. Checked in a fresh process: one that freed
+    large arrays before (other tests) has pages to give the first array too."""
+    import inspect
+    import json
+    import subprocess
+    import sys
+    import textwrap
 
-    assert keep_freed_memory()
-    first, second = _faults_of_two_arrays(100_000_000)
+    code = "\n".join([
+        textwrap.dedent(inspect.getsource(_faults_of_two_arrays)),
+        "from furnace_wall.pipeline.tuning import keep_freed_memory",
+        "import json",
+        "ok = keep_freed_memory()",
+        "print(json.dumps([bool(ok), *_faults_of_two_arrays(100_000_000)]))",
+    ])
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    ok, first, second = json.loads(out.stdout.strip().splitlines()[-1])
+    assert ok
     assert first > 0
     assert second <= first // 10, (first, second)
 

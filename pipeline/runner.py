@@ -169,12 +169,15 @@ class Runner:
         its end on its worker, and a stage's tasks write to the store."""
         assert self.client is not None
         deadline = time.monotonic() + timeout_s
+        clear = 0
         while time.monotonic() < deadline:
             try:
                 running = self.client.run(_executing_keys)
             except Exception:  # noqa: BLE001 - a worker gone: nothing of it runs any more
                 return
-            if not any(k in keys for ks in running.values() for k in ks):
+            # twice in a row: a task sent to a worker just before the cancel may not be there yet
+            clear = clear + 1 if not any(k in keys for ks in running.values() for k in ks) else 0
+            if clear == 2:
                 return
             time.sleep(0.02)
         logging.getLogger(__name__).warning(
@@ -346,9 +349,16 @@ class Pending:
             self._stage.__exit__(None, None, None)
 
 
+#: worker task states from which a task may still run: a task a worker holds ready when the
+#: scheduler's cancel reaches it later than the check would otherwise start after it
+_LIVE_STATES = frozenset({"waiting", "ready", "constrained", "executing", "long-running",
+                          "cancelled", "resumed"})
+
+
 def _executing_keys(dask_worker: Any) -> list[Any]:
-    """The keys of the tasks a worker runs (cancelled ones included, until they end)."""
-    return [ts.key for ts in dask_worker.state.executing]
+    """The keys of the tasks a worker runs or may still run (cancelled ones included, until
+    they end)."""
+    return [key for key, ts in dask_worker.state.tasks.items() if ts.state in _LIVE_STATES]
 
 
 class _Bound:

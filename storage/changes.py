@@ -29,7 +29,14 @@ import numpy as np
 
 from furnace_wall.storage.encoding import DENSE, fs_and_path
 from furnace_wall.storage.errors import StoreError
-from furnace_wall.storage.maps import MAP_CODECS, TILE, MapLevel
+from furnace_wall.storage.maps import (
+    MAP_CODECS,
+    TILE,
+    MapLevel,
+    level_dataset,
+    ome_multiscales,
+    write_coordinates,
+)
 from furnace_wall.storage.store import FurnaceStore, store_exists
 from furnace_wall.storage.tables import MATCH_COLUMNS, MATCH_DIM, read_table, write_table
 
@@ -58,26 +65,10 @@ def write_change(store: FurnaceStore, pair: str, levels: Sequence[MapLevel],
                                 fill_value=fill, compressors=MAP_CODECS,
                                 dimension_names=("z", "theta"), attributes=meta)
             a.with_config(DENSE)[:, :] = np.asarray(values, dtype=dtype)
-        z = lg.create_array("z", shape=(lv.n_z,), chunks=(lv.n_z,), dtype="f8",
-                            dimension_names=("z",), attributes={"units": "m"})
-        z[:] = lv.z_centers()
-        t = lg.create_array("theta", shape=(lv.n_theta,), chunks=(lv.n_theta,), dtype="f8",
-                            dimension_names=("theta",), attributes={"units": "rad"})
-        t[:] = lv.theta_centers()
-        datasets.append({
-            "path": f"{lv.level}/change",
-            "coordinateTransformations": [
-                {"type": "scale", "scale": [lv.pixel_z_m, lv.pixel_theta_rad]},
-                {"type": "translation",
-                 "translation": [lv.z_min_m + 0.5 * lv.pixel_z_m, 0.5 * lv.pixel_theta_rad]},
-            ],
-        })
+        write_coordinates(lg, lv)
+        datasets.append(level_dataset(lv, "change"))
     g.attrs.update({
-        "ome": {"version": "0.5", "multiscales": [{
-            "name": pair,
-            "axes": [{"name": "z", "type": "space", "unit": "meter"},
-                     {"name": "theta", "type": "space"}],
-            "datasets": datasets, "type": "nan-aware 2x2 mean"}]},
+        "ome": ome_multiscales(pair, datasets, "nan-aware 2x2 mean"),
         "furnace_change": {
             "levels": [{"level": lv.level, "shape": [lv.n_z, lv.n_theta],
                         "pixel_z_m": lv.pixel_z_m, "pixel_theta_rad": lv.pixel_theta_rad}

@@ -100,31 +100,10 @@ def create_map(
                             "difference is filled from the nearest measured pixel, or NaN)",
                             "valid_max": 65535},
             )
-        z = lg.create_array("z", shape=(lv.n_z,), chunks=(lv.n_z,), dtype="f8",
-                            dimension_names=("z",), attributes={"units": "m"})
-        z[:] = lv.z_centers()
-        t = lg.create_array("theta", shape=(lv.n_theta,), chunks=(lv.n_theta,), dtype="f8",
-                            dimension_names=("theta",), attributes={"units": "rad"})
-        t[:] = lv.theta_centers()
-        datasets.append({
-            "path": f"{lv.level}/difference",
-            "coordinateTransformations": [
-                {"type": "scale", "scale": [lv.pixel_z_m, lv.pixel_theta_rad]},
-                {"type": "translation",
-                 "translation": [lv.z_min_m + 0.5 * lv.pixel_z_m, 0.5 * lv.pixel_theta_rad]},
-            ],
-        })
+        write_coordinates(lg, lv)
+        datasets.append(level_dataset(lv, "difference"))
     g.attrs.update({
-        "ome": {
-            "version": "0.5",
-            "multiscales": [{
-                "name": method,
-                "axes": [{"name": "z", "type": "space", "unit": "meter"},
-                         {"name": "theta", "type": "space"}],
-                "datasets": datasets,
-                "type": "nan-aware 2x2 mean",
-            }],
-        },
+        "ome": ome_multiscales(method, datasets, "nan-aware 2x2 mean"),
         "furnace_map": {
             "method": method,
             "levels": [{"level": lv.level, "shape": [lv.n_z, lv.n_theta],
@@ -201,6 +180,42 @@ def read_block(store: FurnaceStore, method: str, level: int, rows: slice,
     return np.asarray(difference_array(store, method, level)[rows, cols])
 
 
+
+def write_coordinates(lg: Any, lv: MapLevel) -> None:
+    """The level group's pixel-centre coordinates: ``z`` (metres) and ``theta`` (radians)."""
+    z = lg.create_array("z", shape=(lv.n_z,), chunks=(lv.n_z,), dtype="f8",
+                        dimension_names=("z",), attributes={"units": "m"})
+    z[:] = lv.z_centers()
+    t = lg.create_array("theta", shape=(lv.n_theta,), chunks=(lv.n_theta,), dtype="f8",
+                        dimension_names=("theta",), attributes={"units": "rad"})
+    t[:] = lv.theta_centers()
+
+
+def level_dataset(lv: MapLevel, array: str) -> dict[str, Any]:
+    """A level's OME-Zarr multiscales dataset entry: its array and pixel-centre transform."""
+    return {
+        "path": f"{lv.level}/{array}",
+        "coordinateTransformations": [
+            {"type": "scale", "scale": [lv.pixel_z_m, lv.pixel_theta_rad]},
+            {"type": "translation",
+             "translation": [lv.z_min_m + 0.5 * lv.pixel_z_m, 0.5 * lv.pixel_theta_rad]},
+        ],
+    }
+
+
+def ome_multiscales(name: str, datasets: list[dict[str, Any]], kind: str) -> dict[str, Any]:
+    """The ``ome`` attribute of a multiscale image in the map frame (z metres, theta)."""
+    return {
+        "version": "0.5",
+        "multiscales": [{
+            "name": name,
+            "axes": [{"name": "z", "type": "space", "unit": "meter"},
+                     {"name": "theta", "type": "space"}],
+            "datasets": datasets,
+            "type": kind,
+        }],
+    }
+
 # ---------------------------------------------------------------------------- label images
 #: the OME-Zarr label image of the regions' ids beside each map (``maps/<method>/labels/``)
 LABELS = "regions"
@@ -245,14 +260,7 @@ def create_labels(store: FurnaceStore, method: str, levels: Sequence[MapLevel], 
             ],
         })
     lg.attrs["ome"] = {
-        "version": "0.5",
-        "multiscales": [{
-            "name": LABELS,
-            "axes": [{"name": "z", "type": "space", "unit": "meter"},
-                     {"name": "theta", "type": "space"}],
-            "datasets": datasets,
-            "type": "every 2^l-th pixel",
-        }],
+        **ome_multiscales(LABELS, datasets, "every 2^l-th pixel"),
         "image-label": {
             "version": "0.5",
             "colors": [{"label-value": int(k), "rgba": [int(c) for c in v]}

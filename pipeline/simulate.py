@@ -93,9 +93,7 @@ def write_simulation(
         if ctx is not None:
             ctx.__exit__(None, None, None)
     truth = out / "truth.json"
-    tmp = truth.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(sim.truth, indent=1))
-    tmp.replace(truth)
+    _write_json_whole(truth, sim.truth)
     job = out / "job.toml"
     name = f"{preset}-seed{seed}"
     job.write_text(job_toml({
@@ -152,9 +150,7 @@ def write_epochs(
                                     datetime.date.fromisoformat(series.dates[k]), progress,
                                     furnace=f"{preset}-seed{seed}", tables=tables))
     change = out / "change-truth.json"
-    tmp = change.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(series.change_truth, indent=1))
-    tmp.replace(change)
+    _write_json_whole(change, series.change_truth)
     return EpochFiles(out, written, change)
 
 
@@ -180,9 +176,7 @@ def _write_files(out: Path, sim: Any, name: str, methods: list[str], date: Any,
         if ctx is not None:
             ctx.__exit__(None, None, None)
     truth = out / "truth.json"
-    tmp = truth.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(sim.truth, indent=1))
-    tmp.replace(truth)
+    _write_json_whole(truth, sim.truth)
     job = out / "job.toml"
     job.write_text(job_toml({
         "name": name,
@@ -194,3 +188,10 @@ def _write_files(out: Path, sim: Any, name: str, methods: list[str], date: Any,
         **({"furnace": furnace} if furnace else {}),
     }, tables))
     return SimulationFiles(out, paths, truth, job, total)
+
+
+def _write_json_whole(path: Path, obj: Any) -> None:
+    """Write ``path`` whole or not at all (a temporary file renamed into place)."""
+    tmp = path.with_suffix(".json.partial")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
